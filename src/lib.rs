@@ -34,6 +34,21 @@ pub mod weights;
 
 pub use error::{Error, Result};
 
+/// Keeps large tensor buffers on glibc's heap instead of fresh mmaps: every
+/// candle op allocates its output, and with the default dynamic threshold
+/// each multi-megabyte buffer is mmapped, page-faulted and unmapped again
+/// (measured ≈ 30 % of a training step). Call once at start-up; a no-op on
+/// other platforms.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; it is called before
+    // any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
 /// Milliseconds since `t`: the unit of every stage timing (replies, metrics, logs).
 pub fn elapsed_ms(t: std::time::Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3

@@ -52,6 +52,8 @@ enum Backend {
     Vars {
         map: VarMap,
         rng: Box<Mutex<rand_chacha::ChaCha8Rng>>,
+        /// Linear weights drawn N(0, 1/fan_in) instead of N(0, 0.02²).
+        fan_in: bool,
     },
     /// Shapes only: every tensor is a broadcast zero (no memory), and its
     /// element count is recorded, to count a configuration's parameters.
@@ -87,10 +89,19 @@ impl Weights {
     /// Random weights drawn from a seeded generator; every tensor becomes a
     /// trainable [`Var`] in the returned weights' [`VarMap`].
     pub fn random(seed: u64, dtype: DType, device: &Device) -> Self {
+        Self::random_init(seed, dtype, device, false)
+    }
+
+    /// Like [`Weights::random`]; with `fan_in`, linear weights are drawn
+    /// N(0, 1/fan_in) (unit-variance activations), the start training needs
+    /// at small widths: with 0.02 every attention logit of a 128-wide model
+    /// starts near zero and attention stays uniform for hundreds of steps.
+    pub fn random_init(seed: u64, dtype: DType, device: &Device, fan_in: bool) -> Self {
         Self {
             backend: Backend::Vars {
                 map: VarMap::new(),
                 rng: Box::new(Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(seed))),
+                fan_in,
             },
             dtype,
             device: device.clone(),
@@ -330,7 +341,7 @@ impl Weights {
                     .reshape(vec![1; shape.rank()])?
                     .broadcast_as(shape.clone())?)
             }
-            Backend::Vars { map, rng } => {
+            Backend::Vars { map, rng, .. } => {
                 let data = map.data();
                 let mut data = data
                     .lock()
@@ -421,7 +432,11 @@ impl<'a> Vb<'a> {
 
     /// `Linear(in → out)` with weight `(out, in)` and an optional bias `(out)`.
     pub fn linear(&self, in_dim: usize, out_dim: usize, bias: bool) -> Result<candle_nn::Linear> {
-        let w = self.get((out_dim, in_dim), "weight")?;
+        let std = match &self.weights.backend {
+            Backend::Vars { fan_in: true, .. } => 1.0 / (in_dim.max(1) as f64).sqrt(),
+            _ => 0.02,
+        };
+        let w = self.get_init((out_dim, in_dim), "weight", Init::Normal(std))?;
         let b = if bias {
             Some(self.get_init(out_dim, "bias", Init::Zeros)?)
         } else {

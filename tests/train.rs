@@ -141,3 +141,97 @@ fn training_learns_a_colour_conditioned_policy_and_answer() {
         assert_eq!(ans.answer, name, "{name}: answered {:?}", ans.answer);
     }
 }
+
+/// Vision pre-training learns the per-cell labels (a coloured block in a
+/// random cell, its colour as the "shirt"), and every tower variable moves.
+#[test]
+fn tower_pretraining_learns_cell_colours() {
+    use trackvla::sim::people::NamedColor;
+    use trackvla::train::pretrain::{
+        frame_labels, pretrain_tower, tower_vars, PersonLabel, PretrainOptions,
+    };
+    let cfg = TrackVlaConfig::from_file(&fixtures().join("ckpt-f32/config.json")).unwrap();
+    let model = load_random_with_tokenizer(
+        cfg.clone(),
+        tokenizers::Tokenizer::from_bytes(
+            vocab::build_tokenizer_json(["Follow the person"])
+                .unwrap()
+                .as_bytes(),
+        )
+        .unwrap(),
+        &LoadOptions {
+            seed: 9,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let before: Vec<_> = tower_vars(&model)
+        .unwrap()
+        .into_iter()
+        .map(|(n, v)| (n, v.as_tensor().copy().unwrap()))
+        .collect();
+    let s = cfg.vision.image_size;
+    let cell = s / 8;
+    let palette = [
+        (0usize, NamedColor::ALL[0]),
+        (1, NamedColor::ALL[1]),
+        (2, NamedColor::ALL[2]),
+    ];
+    let mut crops = Vec::new();
+    let mut labels = Vec::new();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    for k in 0..24 {
+        use rand::Rng;
+        let (ci, colour) = palette[k % 3];
+        let (r, c) = (rng.random_range(0..7usize), rng.random_range(0..7usize));
+        let rgb = colour.rgb().map(|v| (v * 255.0) as u8);
+        let mut img = image::RgbImage::from_pixel(s as u32, s as u32, image::Rgb([90, 90, 90]));
+        let mut ids = vec![0u8; s * s];
+        for y in r * cell..(r + 2) * cell {
+            for x in c * cell..(c + 1) * cell {
+                img.put_pixel(x as u32, y as u32, image::Rgb(rgb));
+                ids[y * s + x] = 1;
+            }
+        }
+        let p = PersonLabel {
+            shirt: ci as u8,
+            pants: ((ci + 1) % 3) as u8,
+            man: ci == 0,
+            depth: 1.0 + ci as f32,
+        };
+        labels.push(frame_labels(&ids, s, s, &cfg.vision, 8, &[p]));
+        crops.push(img);
+    }
+    let opts = PretrainOptions {
+        steps: 150,
+        batch: 8,
+        lr: 3e-3,
+        seed: 1,
+    };
+    let log = pretrain_tower(&model, &crops, &labels, &opts, None, |_| {}).unwrap();
+    let mean = |rows: &[trackvla::train::pretrain::PretrainRow],
+                f: fn(&trackvla::train::pretrain::PretrainRow) -> f32| {
+        rows.iter().map(f).sum::<f32>() / rows.len() as f32
+    };
+    let (first, last) = (&log[..10], &log[log.len() - 20..]);
+    assert!(
+        mean(last, |r| r.loss) < 0.3 * mean(first, |r| r.loss),
+        "loss {} → {}",
+        mean(first, |r| r.loss),
+        mean(last, |r| r.loss)
+    );
+    assert!(
+        mean(last, |r| r.colour_acc) > 0.9,
+        "colour accuracy {}",
+        mean(last, |r| r.colour_acc)
+    );
+    for ((name, old), (_, new)) in before.iter().zip(tower_vars(&model).unwrap()) {
+        let d = (old - new.as_tensor())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        assert!(d.to_scalar::<f32>().unwrap() > 0.0, "{name} did not move");
+    }
+}

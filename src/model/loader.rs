@@ -299,6 +299,17 @@ pub fn load_random(cfg: TrackVlaConfig, opts: &LoadOptions) -> Result<TrackVla> 
     load_random_with_tokenizer(cfg, tok, opts)
 }
 
+/// A model to train: seeded random variables with fan-in scaled linear
+/// layers (see [`Weights::random_init`]) and the given tokenizer.
+pub fn load_for_training(
+    cfg: TrackVlaConfig,
+    tok: tokenizers::Tokenizer,
+    opts: &LoadOptions,
+) -> Result<TrackVla> {
+    let weights = Weights::random_init(opts.seed, opts.dtype, &opts.device, true);
+    TrackVla::from_weights(cfg, &weights, tok)
+}
+
 /// A model with seeded random weights (trainable variables) and the given tokenizer.
 pub fn load_random_with_tokenizer(
     cfg: TrackVlaConfig,

@@ -72,6 +72,8 @@ pub struct Figure<'a> {
 pub struct Renderer {
     pub camera: Camera,
     zbuf: Vec<f32>,
+    /// Per pixel of the last frame: 0 = no person, `i + 1` = `people[i]`.
+    ids: Vec<u8>,
 }
 
 /// Light falloff with distance: ambient plus a decaying term.
@@ -215,7 +217,15 @@ impl Renderer {
         Self {
             camera,
             zbuf: vec![f32::INFINITY; camera.width as usize],
+            ids: Vec::new(),
         }
+    }
+
+    /// Which person each pixel of the last rendered frame shows (row-major,
+    /// 0 = none, `i + 1` = the `i`-th figure passed to [`Renderer::render`]):
+    /// the ground truth that vision pre-training learns from.
+    pub fn person_ids(&self) -> &[u8] {
+        &self.ids
     }
 
     /// Renders the view from `pose` (the camera sits at the robot's
@@ -233,6 +243,8 @@ impl Renderer {
         let tint = world.tint;
         let wall_mats = &world.wall_materials;
         self.zbuf.resize(w, f32::INFINITY);
+        self.ids.clear();
+        self.ids.resize(w * h, 0);
         for col in 0..w {
             let sx = (col as f32 + 0.5 - cx) / f;
             // Body direction (1, −sx) in the world frame; unit forward component.
@@ -335,6 +347,7 @@ impl Renderer {
                 for row in r0..r1 {
                     let z = ch + (hor - (row as f32 + 0.5)) * m_per_px;
                     if let Some(col_rgb) = figure_color(p.appearance, uu, z, p.phase, front) {
+                        self.ids[row * w + col] = (i + 1).min(255) as u8;
                         put(
                             &mut buf,
                             (row * w + col) * 3,

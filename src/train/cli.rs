@@ -11,11 +11,24 @@ use anyhow::Context;
 use candle_core::DType;
 
 use crate::config::TrackVlaConfig;
-use crate::model::loader::{load_random_with_tokenizer, LoadOptions, PRESET_TOKENIZER};
+use crate::model::loader::{load_for_training, LoadOptions, PRESET_TOKENIZER};
 use crate::sim::episode::Task;
 use crate::sim::people::NamedColor;
-use crate::train::data::{collect, CollectOptions};
-use crate::train::{kmeans, set_anchors, train, vocab, TrainOptions};
+use crate::train::data::{collect, encode_frames, CollectOptions};
+use crate::train::pretrain::{copy_tower, pretrain_tower, PretrainOptions};
+use crate::train::{kmeans, set_anchors, train, validate, vocab, TrainOptions};
+
+/// A progress bar over `n` items of a `stage`.
+fn progress(n: usize, stage: &str, unit: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(n as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{stage} [{{bar:40}}] {{pos}}/{{len}} {unit} {{msg}} {{elapsed}} eta {{eta}}"
+        ))
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar
+}
 
 /// Flags of `trackvla train`.
 #[derive(clap::Args, Debug, Clone)]
@@ -49,6 +62,23 @@ pub struct TrainArgs {
     /// Largest heading perturbation (rad) of the executed expert plans.
     #[arg(long, default_value_t = 0.35)]
     pub perturb: f32,
+    /// Vision-tower pre-training steps (0: keep the random tower).
+    #[arg(long, default_value_t = 1500)]
+    pub pretrain_steps: usize,
+    /// Frames per pre-training step.
+    #[arg(long, default_value_t = 16)]
+    pub pretrain_batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub pretrain_lr: f64,
+    /// Wall-clock budget of pre-training (its own deadline inside `--minutes`).
+    #[arg(long, default_value_t = 15.0)]
+    pub pretrain_minutes: f64,
+    /// Held-out expert episodes per task for the offline validation at the end.
+    #[arg(long, default_value_t = 2)]
+    pub val_episodes: usize,
+    /// Run the held-out check every N optimiser steps (0: only at the end).
+    #[arg(long, default_value_t = 250)]
+    pub val_every: usize,
 }
 
 /// Every word the simulator's language can produce, so held-out text has no unknowns.
@@ -169,8 +199,8 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     // this collection model and the trained model share its frozen weights.
     let preset_tok =
         tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let collector = load_random_with_tokenizer(cfg.clone(), preset_tok, &opts)?;
-    let mut bank = crate::train::FrameBank::default();
+    let collector = load_for_training(cfg.clone(), preset_tok, &opts)?;
+    let grid = cfg.pooling.fine_grid;
     let copts = CollectOptions {
         tasks: vec![Task::Stt, Task::Dt, Task::At],
         episodes: a.episodes,
@@ -179,22 +209,62 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         perturb: a.perturb,
         ..Default::default()
     };
-    let bar = indicatif::ProgressBar::new((a.episodes * 3) as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "collect [{bar:40}] {pos}/{len} episodes {elapsed} eta {eta}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    let data = collect(&collector, &mut bank, &copts, || bar.inc(1))?;
+    let bar = progress(a.episodes * 3, "collect", "episodes");
+    let data = collect(&cfg.vision, grid, &copts, || bar.inc(1))?;
     bar.finish();
+    // Held-out episodes (another seed) for the offline check at the end.
+    let vopts = CollectOptions {
+        episodes: a.val_episodes,
+        seed: a.seed ^ 0x5A17_0000_0000,
+        track_stride: 5,
+        ..copts.clone()
+    };
+    let val = collect(&cfg.vision, grid, &vopts, || {})?;
     tracing::info!(
-        frames = bank.len(),
+        frames = data.crops.len(),
         track = data.track.len(),
         vqa = data.vqa.len(),
+        val_track = val.track.len(),
         secs = t_start.elapsed().as_secs_f64(),
         "collected"
     );
+
+    // Vision tower pre-training on the collected frames, then frozen.
+    std::fs::create_dir_all(&a.out)?;
+    let mut pre_rows = Vec::new();
+    if a.pretrain_steps > 0 {
+        let bar = progress(a.pretrain_steps, "pretrain", "steps");
+        let popts = PretrainOptions {
+            steps: a.pretrain_steps,
+            batch: a.pretrain_batch,
+            lr: a.pretrain_lr,
+            seed: a.seed,
+        };
+        let pre_deadline = Instant::now() + Duration::from_secs_f64(a.pretrain_minutes * 60.0);
+        let mut pre_log =
+            std::io::BufWriter::new(std::fs::File::create(a.out.join("pretrain_log.jsonl"))?);
+        pre_rows = pretrain_tower(
+            &collector,
+            &data.crops,
+            &data.labels,
+            &popts,
+            Some(pre_deadline),
+            |r| {
+                bar.inc(1);
+                if r.step % 10 == 0 {
+                    bar.set_message(format!(
+                        "loss {:.3} (cover {:.3} colour {:.3} acc {:.2} global {:.3})",
+                        r.loss, r.cover, r.colour, r.colour_acc, r.global
+                    ));
+                }
+                if let Ok(s) = serde_json::to_string(r) {
+                    let _ = writeln!(pre_log, "{s}");
+                }
+            },
+        )?;
+        bar.finish();
+        pre_log.flush()?;
+    }
 
     // Vocabulary, normalisation and anchors from the data.
     let corpus: Vec<String> = base_corpus()
@@ -215,29 +285,11 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     head.traj_offset = off;
     head.traj_scale = sc;
     let k = head.num_anchors;
-    let model = load_random_with_tokenizer(cfg.clone(), tok, &opts)?;
-    let same = (model
-        .encode_pixels(candle_core::Tensor::zeros(
-            (1, 3, cfg.vision.image_size, cfg.vision.image_size),
-            DType::F32,
-            model.device(),
-        )?)?
-        .coarse
-        - collector
-            .encode_pixels(candle_core::Tensor::zeros(
-                (1, 3, cfg.vision.image_size, cfg.vision.image_size),
-                DType::F32,
-                collector.device(),
-            )?)?
-            .coarse)?
-        .abs()?
-        .sum_all()?
-        .to_scalar::<f32>()?;
-    anyhow::ensure!(
-        same == 0.0,
-        "the trained model's vision tower differs from the collection tower"
-    );
+    let model = load_for_training(cfg.clone(), tok, &opts)?;
+    copy_tower(&collector, &model)?;
     drop(collector);
+    let bank = encode_frames(&model, &data.crops, 32)?;
+    let val_bank = encode_frames(&model, &val.crops, 32)?;
     let flat: Vec<Vec<f32>> = trajs
         .iter()
         .map(|t| t.iter().flatten().copied().collect())
@@ -255,16 +307,10 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         seed: a.seed,
         ..Default::default()
     };
-    std::fs::create_dir_all(&a.out)?;
     let log_path = a.out.join("train_log.jsonl");
+    let mut val_log = std::fs::File::create(a.out.join("val_log.jsonl"))?;
     let mut log_file = std::io::BufWriter::new(std::fs::File::create(&log_path)?);
-    let bar = indicatif::ProgressBar::new(a.steps as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "train [{bar:40}] {pos}/{len} {msg} {elapsed} eta {eta}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
+    let bar = progress(a.steps, "train", "steps");
     let deadline = t_start + Duration::from_secs_f64(a.minutes * 60.0);
     let rows = train(
         &model,
@@ -281,6 +327,27 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
                     r.loss, r.mse, r.bce, r.text
                 ));
             }
+            if a.val_every > 0 && (r.step + 1) % a.val_every == 0 {
+                match validate(&model, &val_bank, &val.track, 16) {
+                    Ok(v) => {
+                        tracing::info!(
+                            step = r.step + 1,
+                            anchor_acc = v.anchor_acc,
+                            final_err_m = v.final_err_m,
+                            const_err_m = v.const_final_err_m,
+                            side_acc = v.side_acc,
+                            "held-out"
+                        );
+                        if let Ok(s) = serde_json::to_string(
+                            &serde_json::json!({"step": r.step + 1, "validation": v}),
+                        ) {
+                            let _ = writeln!(val_log, "{s}");
+                            let _ = val_log.flush();
+                        }
+                    }
+                    Err(e) => tracing::warn!("validation failed: {e}"),
+                }
+            }
             if let Ok(s) = serde_json::to_string(r) {
                 let _ = writeln!(log_file, "{s}");
             }
@@ -290,9 +357,24 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     log_file.flush()?;
     crate::model::loader::save_checkpoint(&model, tok_json.as_bytes(), &a.out, DType::F32)?;
     plot_losses(&rows, &a.out.join("loss.png"))?;
+    let v = validate(&model, &val_bank, &val.track, 16)?;
+    eprintln!(
+        "held-out: {} samples, anchor acc {:.3}, final-waypoint error {:.3} m (constant plan {:.3} m), side acc {:.3}",
+        v.samples, v.anchor_acc, v.final_err_m, v.const_final_err_m, v.side_acc
+    );
+    let pre_last = pre_rows.len().saturating_sub(50);
+    let pre_tail = &pre_rows[pre_last..];
+    let tail_mean = |f: fn(&crate::train::pretrain::PretrainRow) -> f32| {
+        pre_tail.iter().map(f).sum::<f32>() / pre_tail.len().max(1) as f32
+    };
     let meta = serde_json::json!({
+        "validation": v,
+        "pretrain": {
+            "steps_run": pre_rows.len(), "batch": a.pretrain_batch, "lr": a.pretrain_lr,
+            "last50_loss": tail_mean(|r| r.loss), "last50_colour_acc": tail_mean(|r| r.colour_acc),
+        },
         "seed": a.seed, "episodes_per_task": a.episodes, "max_steps": a.max_steps,
-        "perturb": a.perturb, "frames": bank.len(), "track_samples": data.track.len(),
+        "perturb": a.perturb, "frames": bank.len(), "val_samples": val.track.len(), "track_samples": data.track.len(),
         "vqa_samples": data.vqa.len(), "steps_run": rows.len(), "options": topts,
         "minutes_total": t_start.elapsed().as_secs_f64() / 60.0,
     });

@@ -10,8 +10,9 @@ use std::collections::BTreeSet;
 use rand::{Rng, SeedableRng};
 use rand_distr::Distribution;
 
+use crate::config::VisionConfig;
 use crate::error::{Error, Result};
-use crate::model::preprocess::{decode_image, ImageLimits};
+use crate::model::preprocess::{decode_image, resize_center_crop, ImageLimits};
 use crate::model::TrackVla;
 use crate::sim::dataset::{central, in_view, questions};
 use crate::sim::episode::{episode_seed, EpisodeSpec, Sim, SimConfig, Task};
@@ -19,6 +20,7 @@ use crate::sim::eval::JPEG_QUALITY;
 use crate::sim::expert::Expert;
 use crate::sim::metrics::Judge;
 use crate::sim::render::{encode_jpeg, Renderer};
+use crate::train::pretrain::{frame_labels, FrameLabels, PersonLabel};
 use crate::train::{FrameBank, TrackItem, VqaItem};
 
 /// What to collect.
@@ -37,8 +39,8 @@ pub struct CollectOptions {
     pub track_stride: usize,
     /// Recognition questions every `vqa_stride` steps.
     pub vqa_stride: usize,
-    /// Frames per vision-tower batch.
-    pub vision_batch: usize,
+    /// Episodes simulated in parallel.
+    pub jobs: usize,
 }
 
 impl Default for CollectOptions {
@@ -51,14 +53,20 @@ impl Default for CollectOptions {
             perturb: 0.35,
             track_stride: 1,
             vqa_stride: 10,
-            vision_batch: 16,
+            jobs: 2,
         }
     }
 }
 
 /// Collected samples and every text they contain (for the vocabulary).
+/// Frame ids in the items index `crops` / `labels` (and the [`FrameBank`]
+/// later built from them).
 #[derive(Default)]
 pub struct Collected {
+    /// Each frame as the tower sees it: the preprocessor's centre crop.
+    pub crops: Vec<image::RgbImage>,
+    /// Per frame: cell labels for tower pre-training.
+    pub labels: Vec<FrameLabels>,
     pub track: Vec<TrackItem>,
     pub vqa: Vec<VqaItem>,
     pub texts: BTreeSet<String>,
@@ -77,109 +85,195 @@ fn rotate(wps: &[[f32; 3]], a: f32) -> Vec<[f32; 3]> {
         .collect()
 }
 
-/// Runs the expert episodes and fills `bank`; `on_episode` ticks a progress bar.
-pub fn collect(
+/// Encodes every collected frame with `model`'s (frozen) tower into a bank.
+pub fn encode_frames(
     model: &TrackVla,
-    bank: &mut FrameBank,
+    crops: &[image::RgbImage],
+    batch: usize,
+) -> Result<FrameBank> {
+    let mut bank = FrameBank::default();
+    let cfg = &model.config.vision;
+    for chunk in crops.chunks(batch.max(1)) {
+        let refs: Vec<&image::RgbImage> = chunk.iter().collect();
+        let px = crate::train::pretrain::crops_to_pixels(&refs, cfg, model)?;
+        let enc = model.encode_pixels(px)?;
+        for f in enc.frames()? {
+            bank.coarse.push(f.coarse.detach());
+            bank.fine.push(f.fine.detach());
+        }
+    }
+    Ok(bank)
+}
+
+/// Runs the expert episodes on `opts.jobs` threads (merged in a fixed order,
+/// so the result does not depend on the thread count); `on_episode` ticks a
+/// progress bar. `grid` is the fine-token grid side the frame labels are made for.
+pub fn collect(
+    vision: &VisionConfig,
+    grid: usize,
     opts: &CollectOptions,
     mut on_episode: impl FnMut(),
+) -> Result<Collected> {
+    let jobs: Vec<(Task, u64)> = opts
+        .tasks
+        .iter()
+        .enumerate()
+        .flat_map(|(ti, &task)| {
+            (0..opts.episodes).map(move |i| {
+                (
+                    task,
+                    episode_seed(opts.seed ^ ((ti as u64 + 1) << 40), i as u64),
+                )
+            })
+        })
+        .collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut parts: Vec<Option<Result<Collected>>> = (0..jobs.len()).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::channel();
+        for _ in 0..opts.jobs.clamp(1, jobs.len().max(1)) {
+            let tx = tx.clone();
+            let (jobs, next) = (&jobs, &next);
+            scope.spawn(move || loop {
+                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(&(task, seed)) = jobs.get(k) else {
+                    break;
+                };
+                if tx
+                    .send((k, episode(task, seed, vision, grid, opts)))
+                    .is_err()
+                {
+                    break;
+                }
+            });
+        }
+        drop(tx);
+        for (k, r) in rx {
+            on_episode();
+            parts[k] = Some(r);
+        }
+    });
+    let mut out = Collected::default();
+    for p in parts {
+        let p = p.ok_or_else(|| Error::Invalid("a collection worker stopped".into()))??;
+        let off = out.crops.len();
+        out.crops.extend(p.crops);
+        out.labels.extend(p.labels);
+        out.track.extend(p.track.into_iter().map(|mut t| {
+            t.history.iter_mut().for_each(|i| *i += off);
+            t.current += off;
+            t
+        }));
+        out.vqa.extend(p.vqa.into_iter().map(|mut v| {
+            v.frames.iter_mut().for_each(|i| *i += off);
+            v
+        }));
+        out.texts.extend(p.texts);
+        out.episodes += p.episodes;
+    }
+    Ok(out)
+}
+
+/// One expert episode of `task` (frame ids local to it).
+fn episode(
+    task: Task,
+    seed: u64,
+    vision: &VisionConfig,
+    grid: usize,
+    opts: &CollectOptions,
 ) -> Result<Collected> {
     let mut out = Collected::default();
     let cfg = SimConfig {
         max_steps: opts.max_steps,
         ..SimConfig::default()
     };
-    for (ti, &task) in opts.tasks.iter().enumerate() {
-        for i in 0..opts.episodes {
-            let seed = episode_seed(opts.seed ^ ((ti as u64 + 1) << 40), i as u64);
-            let spec = EpisodeSpec::generate(task, seed);
-            let instruction = spec.instruction.clone();
-            out.texts.insert(instruction.clone());
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xDA27);
-            let sigma = rng.random::<f32>() * opts.perturb;
-            let normal = rand_distr::Normal::new(0.0f32, (sigma * 0.44).max(1e-6))
-                .map_err(|e| Error::Invalid(e.to_string()))?;
-            let mut sim = Sim::new(spec, cfg);
-            let mut renderer = Renderer::new(cfg.camera);
-            let mut expert = Expert::default();
-            let mut judge = Judge::new(cfg.max_steps);
-            let mut pixels = Vec::new();
-            let mut labels = Vec::new();
-            let mut centres: Vec<Option<usize>> = Vec::new();
-            let mut vqa_here: Vec<(usize, Vec<usize>, String, String)> = Vec::new();
-            let mut delta = 0f32;
-            loop {
-                let step = sim.step;
-                let img = renderer.render(&sim.spec.world, sim.robot, &sim.figures());
-                let jpeg = encode_jpeg(&img, JPEG_QUALITY).map_err(sim_err)?;
-                let rgb = decode_image(&jpeg, ImageLimits::default())?;
-                pixels.push(model.preprocess(std::slice::from_ref(&rgb))?);
-                let wps = expert.act(&sim);
-                labels.push(wps.clone());
-                let view = in_view(&sim);
-                centres.push(central(&view, cfg.camera.width as f32));
-                if step.is_multiple_of(opts.vqa_stride.max(1)) {
-                    for (q, a) in questions(&sim, &view, &mut rng) {
-                        vqa_here.push((step, vec![step], q, a));
-                    }
-                    // Identity over time: the central person now vs 2 s ago.
-                    if step >= 20 {
-                        if let (Some(now), Some(then)) = (centres[step], centres[step - 20]) {
-                            let a = if now == then { "yes" } else { "no" };
-                            vqa_here.push((
-                                step,
-                                vec![step - 20, step],
-                                "Is the person in the centre of the last frame the same person as in the centre of the first frame?".into(),
-                                a.into(),
-                            ));
-                        }
-                    }
-                }
-                delta = 0.9 * delta + normal.sample(&mut rng);
-                let exec = if sigma > 0.0 {
-                    rotate(&wps, delta)
-                } else {
-                    wps
-                };
-                let obs = sim.apply(&exec);
-                if judge.push(obs).is_some() {
-                    break;
+    let spec = EpisodeSpec::generate(task, seed);
+    let instruction = spec.instruction.clone();
+    out.texts.insert(instruction.clone());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xDA27);
+    let sigma = rng.random::<f32>() * opts.perturb;
+    let normal = rand_distr::Normal::new(0.0f32, (sigma * 0.44).max(1e-6))
+        .map_err(|e| Error::Invalid(e.to_string()))?;
+    let mut sim = Sim::new(spec, cfg);
+    let mut renderer = Renderer::new(cfg.camera);
+    let mut expert = Expert::default();
+    let mut judge = Judge::new(cfg.max_steps);
+    let first = out.crops.len();
+    let mut labels = Vec::new();
+    let mut centres: Vec<Option<usize>> = Vec::new();
+    let mut vqa_here: Vec<(usize, Vec<usize>, String, String)> = Vec::new();
+    let mut delta = 0f32;
+    loop {
+        let step = sim.step;
+        let img = renderer.render(&sim.spec.world, sim.robot, &sim.figures());
+        let jpeg = encode_jpeg(&img, JPEG_QUALITY).map_err(sim_err)?;
+        let rgb = decode_image(&jpeg, ImageLimits::default())?;
+        out.crops.push(resize_center_crop(&rgb, vision.image_size));
+        let people: Vec<PersonLabel> = sim
+            .people
+            .iter()
+            .map(|p| PersonLabel::new(&p.appearance, sim.robot.to_local(p.pos)[0]))
+            .collect();
+        out.labels.push(frame_labels(
+            renderer.person_ids(),
+            cfg.camera.width as usize,
+            cfg.camera.height as usize,
+            vision,
+            grid,
+            &people,
+        ));
+        let wps = expert.act(&sim);
+        labels.push(wps.clone());
+        let view = in_view(&sim);
+        centres.push(central(&view, cfg.camera.width as f32));
+        if step.is_multiple_of(opts.vqa_stride.max(1)) {
+            for (q, a) in questions(&sim, &view, &mut rng) {
+                vqa_here.push((step, vec![step], q, a));
+            }
+            // Identity over time: the central person now vs 2 s ago.
+            if step >= 20 {
+                if let (Some(now), Some(then)) = (centres[step], centres[step - 20]) {
+                    let a = if now == then { "yes" } else { "no" };
+                    vqa_here.push((
+                        step,
+                        vec![step - 20, step],
+                        "Is the person in the centre of the last frame the same person as in the centre of the first frame?".into(),
+                        a.into(),
+                    ));
                 }
             }
-            // Frozen tower, in batches.
-            let mut ids = Vec::with_capacity(pixels.len());
-            for chunk in pixels.chunks(opts.vision_batch.max(1)) {
-                let px = candle_core::Tensor::cat(chunk, 0)?;
-                let enc = model.encode_pixels(px)?;
-                let first = bank.len();
-                for f in enc.frames()? {
-                    bank.coarse.push(f.coarse.detach());
-                    bank.fine.push(f.fine.detach());
-                }
-                ids.extend(first..bank.len());
-            }
-            for (t, wps) in labels.into_iter().enumerate() {
-                if t.is_multiple_of(opts.track_stride.max(1)) {
-                    out.track.push(TrackItem {
-                        history: ids[..t].to_vec(),
-                        current: ids[t],
-                        instruction: instruction.clone(),
-                        waypoints: wps,
-                    });
-                }
-            }
-            for (_, frames, q, a) in vqa_here {
-                out.texts.insert(q.clone());
-                out.texts.insert(a.clone());
-                out.vqa.push(VqaItem {
-                    frames: frames.into_iter().map(|f| ids[f]).collect(),
-                    question: q,
-                    answer: a,
-                });
-            }
-            out.episodes += 1;
-            on_episode();
+        }
+        delta = 0.9 * delta + normal.sample(&mut rng);
+        let exec = if sigma > 0.0 {
+            rotate(&wps, delta)
+        } else {
+            wps
+        };
+        let obs = sim.apply(&exec);
+        if judge.push(obs).is_some() {
+            break;
         }
     }
+    let ids: Vec<usize> = (first..out.crops.len()).collect();
+    for (t, wps) in labels.into_iter().enumerate() {
+        if t.is_multiple_of(opts.track_stride.max(1)) {
+            out.track.push(TrackItem {
+                history: ids[..t].to_vec(),
+                current: ids[t],
+                instruction: instruction.clone(),
+                waypoints: wps,
+            });
+        }
+    }
+    for (_, frames, q, a) in vqa_here {
+        out.texts.insert(q.clone());
+        out.texts.insert(a.clone());
+        out.vqa.push(VqaItem {
+            frames: frames.into_iter().map(|f| ids[f]).collect(),
+            question: q,
+            answer: a,
+        });
+    }
+    out.episodes = 1;
     Ok(out)
 }

@@ -9,6 +9,7 @@
 pub mod cli;
 pub mod data;
 pub mod kmeans;
+pub mod pretrain;
 pub mod vocab;
 
 use candle_core::{DType, Tensor, Var, D};
@@ -85,6 +86,14 @@ pub struct TrainOptions {
     /// Training timesteps are drawn from U{0..t_max-1}.
     pub t_max: usize,
     pub seed: u64,
+    /// Weight of an auxiliary plan regression from the condition (a linear
+    /// probe on the LLM's last hidden state, not part of the checkpoint),
+    /// fading linearly to 0 over `aux_steps`. It breaks the symmetry of the
+    /// start: while the condition hardly depends on the frames, the anchor
+    /// classifier can only learn the marginal and sends the LLM almost no
+    /// signal; a direct regression of the expert plan does. 0 = SPEC loss only.
+    pub aux_weight: f64,
+    pub aux_steps: usize,
 }
 
 impl Default for TrainOptions {
@@ -101,6 +110,8 @@ impl Default for TrainOptions {
             alpha: 1.0,
             t_max: 50,
             seed: 0,
+            aux_weight: 0.0,
+            aux_steps: 0,
         }
     }
 }
@@ -123,6 +134,8 @@ pub struct BatchLoss {
     pub mse: f32,
     pub bce: f32,
     pub text: f32,
+    /// The auxiliary regression loss (unweighted; 0 when off).
+    pub aux: f32,
 }
 
 /// Index of the anchor nearest to a trajectory: mean L2 distance of the (x, y) waypoints.
@@ -158,6 +171,7 @@ pub fn batch_loss(
     track: &[&TrackItem],
     vqa: &[&VqaItem],
     opts: &TrainOptions,
+    aux: Option<(&candle_nn::Linear, f64)>,
     rng: &mut impl Rng,
 ) -> Result<BatchLoss> {
     let head = model.action_head().ok_or(Error::NoActionHead)?;
@@ -192,7 +206,7 @@ pub fn batch_loss(
 
     // Tracking: condition = last position of each tracking sample.
     let bt = track.len();
-    let (mut track_loss, mut mse_v, mut bce_v) = (None, 0f32, 0f32);
+    let (mut track_loss, mut mse_v, mut bce_v, mut aux_v) = (None, 0f32, 0f32, 0f32);
     if bt > 0 {
         let cfg = head.config();
         let (m, nw) = (cfg.num_anchors, cfg.num_waypoints);
@@ -247,12 +261,20 @@ pub fn batch_loss(
             .broadcast_as((bt, 1, nw * 3))?
             .contiguous()?;
         let x0p = x0.gather(&idx, 1)?.squeeze(1)?;
-        let mse = (x0p - gt)?.sqr()?.mean_all()?;
+        let mse = (x0p - &gt)?.sqr()?.mean_all()?;
         let y = Tensor::from_vec(onehot, (bt, m), &dev)?.to_dtype(dt)?;
         let bce = ((softplus(&scores)? - (&scores * &y)?)?.sum_all()? / bt as f64)?;
         mse_v = mse.to_dtype(DType::F32)?.to_scalar::<f32>()?;
         bce_v = bce.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-        track_loss = Some((mse + (bce * opts.lambda)?)?);
+        let mut tl = (mse + (bce * opts.lambda)?)?;
+        if let Some((probe, w)) = aux.filter(|(_, w)| *w > 0.0) {
+            use candle_core::Module;
+            let pred = probe.forward(&cond.to_dtype(DType::F32)?)?;
+            let la = (pred - gt.to_dtype(DType::F32)?)?.sqr()?.mean_all()?;
+            aux_v = la.to_scalar::<f32>()?;
+            tl = (tl.to_dtype(DType::F32)? + (la * w)?)?;
+        }
+        track_loss = Some(tl);
     }
 
     // Text: cross-entropy of every answer token (EOS included).
@@ -286,6 +308,7 @@ pub fn batch_loss(
         mse: mse_v,
         bce: bce_v,
         text: text_v,
+        aux: aux_v,
     })
 }
 
@@ -346,6 +369,7 @@ pub struct LogRow {
     pub mse: f32,
     pub bce: f32,
     pub text: f32,
+    pub aux: f32,
     pub secs: f64,
 }
 
@@ -360,7 +384,21 @@ pub fn train(
     deadline: Option<std::time::Instant>,
     mut on_step: impl FnMut(&LogRow),
 ) -> Result<Vec<LogRow>> {
-    let vars: Vec<Var> = trainable_vars(model)?.into_iter().map(|(_, v)| v).collect();
+    let mut vars: Vec<Var> = trainable_vars(model)?.into_iter().map(|(_, v)| v).collect();
+    let probe_map = candle_nn::VarMap::new();
+    let probe = if opts.aux_weight > 0.0 {
+        let head = model.action_head().ok_or(Error::NoActionHead)?.config();
+        let vb = candle_nn::VarBuilder::from_varmap(&probe_map, DType::F32, model.device());
+        let p = candle_nn::linear(
+            model.config.llm.hidden_size,
+            head.num_waypoints * 3,
+            vb.pp("aux_probe"),
+        )?;
+        vars.extend(probe_map.all_vars());
+        Some(p)
+    } else {
+        None
+    };
     let mut opt = AdamW::new(
         vars,
         ParamsAdamW {
@@ -385,7 +423,16 @@ pub fn train(
         let vb: Vec<&VqaItem> = (0..opts.batch_vqa.min(vqa.len()))
             .map(|_| &vqa[rng.random_range(0..vqa.len())])
             .collect();
-        let l = batch_loss(model, bank, &tb, &vb, opts, &mut rng)?;
+        let w = opts.aux_weight * (1.0 - step as f64 / opts.aux_steps.max(1) as f64).max(0.0);
+        let l = batch_loss(
+            model,
+            bank,
+            &tb,
+            &vb,
+            opts,
+            probe.as_ref().map(|p| (p, w)),
+            &mut rng,
+        )?;
         opt.backward_step(&l.total)?;
         let row = LogRow {
             step,
@@ -395,6 +442,7 @@ pub fn train(
             mse: l.mse,
             bce: l.bce,
             text: l.text,
+            aux: l.aux,
             secs: t0.elapsed().as_secs_f64(),
         };
         if !row.loss.is_finite() {
@@ -404,4 +452,93 @@ pub fn train(
         log.push(row);
     }
     Ok(log)
+}
+
+/// Offline agreement of the model with the expert on held-out tracking
+/// samples, through the inference path (`track_batch`, ε = 0). Much cheaper
+/// than closed-loop evaluation, so it can judge a run as soon as it ends.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct Validation {
+    pub samples: usize,
+    /// Share of samples whose chosen anchor is the one nearest the expert plan.
+    pub anchor_acc: f64,
+    /// Mean L2 error (m) of the last waypoint, model vs expert.
+    pub final_err_m: f64,
+    /// The same for the best constant plan (the mean expert plan): the bar to beat.
+    pub const_final_err_m: f64,
+    /// Share of samples where the model's last waypoint turns to the same
+    /// side as the expert's (expert |y| > 0.3 m only).
+    pub side_acc: f64,
+}
+
+/// Runs [`Validation`] over `items` in batches of `batch`.
+pub fn validate(
+    model: &TrackVla,
+    bank: &FrameBank,
+    items: &[TrackItem],
+    batch: usize,
+) -> Result<Validation> {
+    let head = model.action_head().ok_or(Error::NoActionHead)?;
+    let anchors: Vec<Vec<[f32; 3]>> = head
+        .anchors()
+        .to_dtype(DType::F32)?
+        .to_vec3::<f32>()?
+        .into_iter()
+        .map(|a| a.into_iter().map(|w| [w[0], w[1], w[2]]).collect())
+        .collect();
+    let frames: Vec<crate::model::FrameTokens> = (0..bank.len())
+        .map(|i| crate::model::FrameTokens {
+            coarse: bank.coarse[i].clone(),
+            fine: bank.fine[i].clone(),
+        })
+        .collect();
+    let n = items.len();
+    if n == 0 {
+        return Ok(Validation::default());
+    }
+    let last = |w: &[[f32; 3]]| w.last().copied().unwrap_or([0.0; 3]);
+    let mut mean = [0f64; 2];
+    for it in items {
+        let l = last(&it.waypoints);
+        mean[0] += l[0] as f64 / n as f64;
+        mean[1] += l[1] as f64 / n as f64;
+    }
+    let (mut hit, mut err, mut cerr, mut side, mut sided) = (0usize, 0f64, 0f64, 0usize, 0usize);
+    for chunk in items.chunks(batch.max(1)) {
+        let hists: Vec<Vec<crate::model::FrameTokens>> = chunk
+            .iter()
+            .map(|it| it.history.iter().map(|i| frames[*i].clone()).collect())
+            .collect();
+        let reqs: Vec<crate::model::TrackRequest> = chunk
+            .iter()
+            .zip(&hists)
+            .map(|(it, h)| crate::model::TrackRequest {
+                history: h,
+                current: &frames[it.current],
+                instruction: &it.instruction,
+                noise: crate::model::Noise::Zero,
+            })
+            .collect();
+        for (it, out) in chunk.iter().zip(model.track_batch(&reqs)?) {
+            if out.best_index == nearest_anchor(&anchors, &it.waypoints) {
+                hit += 1;
+            }
+            let (p, g) = (last(&out.best), last(&it.waypoints));
+            err += (((p[0] - g[0]).powi(2) + (p[1] - g[1]).powi(2)) as f64).sqrt();
+            cerr += ((mean[0] - g[0] as f64).powi(2) + (mean[1] - g[1] as f64).powi(2)).sqrt();
+            if g[1].abs() > 0.3 {
+                sided += 1;
+                if p[1].signum() == g[1].signum() {
+                    side += 1;
+                }
+            }
+        }
+    }
+    Ok(Validation {
+        samples: n,
+        anchor_acc: hit as f64 / n as f64,
+        final_err_m: err / n as f64,
+        const_final_err_m: cerr / n as f64,
+        side_acc: side as f64 / sided.max(1) as f64,
+    })
 }
