@@ -10,14 +10,15 @@ use candle_core::DType;
 
 use super::{run, AppState, ServerConfig};
 use crate::engine::EngineConfig;
-use crate::model::loader::{load_model, LoadOptions, PRESET_TOKENIZER};
+use crate::model::loader::{load_model, LoadOptions};
 use crate::model::preprocess::ImageLimits;
 use crate::model::TrackVla;
 
-/// The shipped random-weights tiny checkpoint, embedded so `trackvla serve`
+/// The shipped tiny checkpoint (`weights/tiny`), embedded so `trackvla serve`
 /// works from any directory.
 const TINY_CONFIG: &[u8] = include_bytes!("../../weights/tiny/config.json");
 const TINY_WEIGHTS: &[u8] = include_bytes!("../../weights/tiny/model.safetensors");
+const TINY_TOKENIZER: &[u8] = include_bytes!("../../weights/tiny/tokenizer.json");
 /// Where the default model is looked for first (relative to the working dir).
 const TINY_DIR: &str = "weights/tiny";
 
@@ -128,7 +129,7 @@ fn default_model_dir() -> anyhow::Result<PathBuf> {
     let files: [(&str, &[u8]); 3] = [
         ("config.json", TINY_CONFIG),
         ("model.safetensors", TINY_WEIGHTS),
-        ("tokenizer.json", PRESET_TOKENIZER),
+        ("tokenizer.json", TINY_TOKENIZER),
     ];
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     for (name, bytes) in files {

@@ -1,0 +1,132 @@
+//! The shipped default model (`weights/tiny`, what `trackvla serve` loads
+//! with no flags) really tracks: a short closed-loop run on fixed seeds that
+//! the training never saw, and the same checkpoint answering through the
+//! server (tracking and VQA). These fail if the shipped model stops tracking
+//! (the seeded random checkpoint scores SR 0.0 here, which is why they are
+//! `#[ignore]`d until a trained model replaces it).
+
+use std::path::Path;
+use std::sync::Arc;
+
+use trackvla::model::loader::{load_model, LoadOptions};
+use trackvla::sim::episode::{EpisodeSpec, Sim, SimConfig, Task};
+use trackvla::sim::eval::{evaluate, Batch, RunOptions, JPEG_QUALITY};
+use trackvla::sim::metrics::Summary;
+use trackvla::sim::policy::{ModelPolicy, Policy, StandStill};
+use trackvla::sim::render::{encode_jpeg, Renderer};
+
+/// Seed of the CI episodes (training uses seeds 0..=99 and their held-out
+/// derivations; the report's evaluation uses 1000+).
+const CI_SEED: u64 = 4242;
+
+fn shipped() -> Arc<trackvla::model::TrackVla> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/tiny");
+    Arc::new(
+        load_model(&dir.display().to_string(), &LoadOptions::default())
+            .expect("weights/tiny loads"),
+    )
+}
+
+fn run(task: Task, episodes: usize, make: &trackvla::sim::eval::PolicyFactory) -> Summary {
+    let batch = Batch {
+        task,
+        episodes,
+        seed: CI_SEED,
+        cfg: SimConfig::default(),
+        opts: RunOptions { keep_frames: false },
+        jobs: 2,
+    };
+    let r = evaluate(&batch, make, &|_| Ok(())).expect("episodes run");
+    Summary::of(&r.iter().map(|r| r.metrics).collect::<Vec<_>>())
+}
+
+#[test]
+#[ignore = "weights/tiny is still the seeded random checkpoint (issue 5): run with --ignored once a trained model ships"]
+fn shipped_model_tracks_in_closed_loop() {
+    let model = shipped();
+    let m = model.clone();
+    let s = run(Task::Stt, 10, &move || {
+        Ok(Box::new(ModelPolicy::new(m.clone())) as Box<dyn Policy>)
+    });
+    let still = run(Task::Stt, 10, &|| {
+        Ok(Box::new(StandStill) as Box<dyn Policy>)
+    });
+    eprintln!(
+        "STT, 10 episodes, seed {CI_SEED}: model SR {:.2} TR {:.3}; stand-still SR {:.2} TR {:.3}",
+        s.sr, s.tr, still.sr, still.tr
+    );
+    assert!(
+        s.sr >= 0.6,
+        "shipped model SR {:.2} < 0.6 on 10 STT episodes",
+        s.sr
+    );
+    assert!(
+        s.tr > still.tr + 0.3,
+        "TR {:.3} vs stand-still {:.3}",
+        s.tr,
+        still.tr
+    );
+}
+
+#[test]
+#[ignore = "weights/tiny is still the seeded random checkpoint (issue 5): run with --ignored once a trained model ships"]
+fn shipped_model_answers_through_the_server() {
+    use trackvla::server::{run as serve, AppState, ServerConfig};
+    let model = shipped();
+    // A simulator frame with one person, slightly right of centre.
+    let spec = EpisodeSpec::generate(Task::Stt, CI_SEED);
+    let instruction = spec.instruction.clone();
+    let sim = Sim::new(spec, SimConfig::default());
+    let mut renderer = Renderer::new(SimConfig::default().camera);
+    let img = renderer.render(&sim.spec.world, sim.robot, &sim.figures());
+    let jpeg = encode_jpeg(&img, JPEG_QUALITY).unwrap();
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let state = AppState::new(model, ServerConfig::default()).unwrap();
+        let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(serve(listener, state, async move {
+            let _ = rx.await;
+        }));
+        let http = reqwest::Client::new();
+        let base = format!("http://{addr}");
+        let r = http
+            .post(format!("{base}/v1/sessions"))
+            .json(&serde_json::json!({ "instruction": instruction }))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), reqwest::StatusCode::CREATED);
+        let v: serde_json::Value = r.json().await.unwrap();
+        let id = v["session_id"].as_str().unwrap().to_string();
+        let mut last = serde_json::Value::Null;
+        for _ in 0..3 {
+            let r = http
+                .post(format!("{base}/v1/sessions/{id}/frames"))
+                .body(jpeg.clone())
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), reqwest::StatusCode::OK);
+            last = r.json().await.unwrap();
+        }
+        let wps = last["waypoints"].as_array().expect("waypoints");
+        assert_eq!(wps.len(), 10);
+        // The plan moves forward towards the person (1.5–2.5 m ahead).
+        let end_x = wps[9][0].as_f64().unwrap();
+        assert!(end_x > 0.2 && end_x < 4.0, "last waypoint x {end_x}");
+        let r = http
+            .post(format!("{base}/v1/sessions/{id}/vqa"))
+            .json(&serde_json::json!({ "question": "How many people can you see?" }))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), reqwest::StatusCode::OK);
+        let v: serde_json::Value = r.json().await.unwrap();
+        assert_eq!(v["answer"].as_str(), Some("one"), "{v}");
+        let _ = stop.send(());
+        task.await.unwrap().unwrap();
+    });
+}
