@@ -290,6 +290,14 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     drop(collector);
     let bank = encode_frames(&model, &data.crops, 32)?;
     let val_bank = encode_frames(&model, &val.crops, 32)?;
+    let r2 = crate::train::pretrain::mean_token_bearing_r2(
+        (&bank, &data.labels),
+        (&val_bank, &val.labels),
+    )?;
+    tracing::info!(
+        r2,
+        "nearest person's bearing from the mean fine token (held-out R²)"
+    );
     let flat: Vec<Vec<f32>> = trajs
         .iter()
         .map(|t| t.iter().flatten().copied().collect())
@@ -372,6 +380,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         "pretrain": {
             "steps_run": pre_rows.len(), "batch": a.pretrain_batch, "lr": a.pretrain_lr,
             "last50_loss": tail_mean(|r| r.loss), "last50_colour_acc": tail_mean(|r| r.colour_acc),
+            "mean_token_bearing_r2": r2,
         },
         "seed": a.seed, "episodes_per_task": a.episodes, "max_steps": a.max_steps,
         "perturb": a.perturb, "frames": bank.len(), "val_samples": val.track.len(), "track_samples": data.track.len(),

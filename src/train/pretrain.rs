@@ -446,3 +446,111 @@ mod tests {
         }
     }
 }
+
+/// How well the *mean* of a frame's fine tokens tells the nearest person's
+/// bearing: ridge regression fitted on `train`, R² on `held_out` (frames
+/// where someone is seen). At the start of LLM training the condition is
+/// close to that mean, so this predicts whether tracking can start learning.
+pub fn mean_token_bearing_r2(
+    train: (&crate::train::FrameBank, &[FrameLabels]),
+    held_out: (&crate::train::FrameBank, &[FrameLabels]),
+) -> Result<f64> {
+    let slot = 2 * NamedColor::ALL.len() * 3;
+    let rows = |bank: &crate::train::FrameBank,
+                labels: &[FrameLabels]|
+     -> Result<(Vec<Vec<f64>>, Vec<f64>)> {
+        let (mut xs, mut ys) = (Vec::new(), Vec::new());
+        for (f, l) in bank.fine.iter().zip(labels) {
+            if l.global.get(slot).copied().unwrap_or(0.0) < 0.5 {
+                continue;
+            }
+            let m: Vec<f32> = f.to_dtype(DType::F32)?.mean(0)?.to_vec1()?;
+            let mut x: Vec<f64> = m.into_iter().map(f64::from).collect();
+            x.push(1.0);
+            xs.push(x);
+            ys.push(l.global[slot + 1] as f64);
+        }
+        Ok((xs, ys))
+    };
+    let (xt, yt) = rows(train.0, train.1)?;
+    let (xv, yv) = rows(held_out.0, held_out.1)?;
+    if xt.is_empty() || xv.is_empty() {
+        return Ok(0.0);
+    }
+    let d = xt[0].len();
+    let mut a = nalgebra::DMatrix::<f64>::zeros(d, d);
+    let mut b = nalgebra::DVector::<f64>::zeros(d);
+    for (x, y) in xt.iter().zip(&yt) {
+        for i in 0..d {
+            b[i] += x[i] * y;
+            for j in 0..d {
+                a[(i, j)] += x[i] * x[j];
+            }
+        }
+    }
+    for i in 0..d {
+        a[(i, i)] += 1e-3 * xt.len() as f64;
+    }
+    let w = a
+        .lu()
+        .solve(&b)
+        .ok_or_else(|| Error::Invalid("singular ridge system".into()))?;
+    let mean = yv.iter().sum::<f64>() / yv.len() as f64;
+    let (mut ss_res, mut ss_tot) = (0.0, 0.0);
+    for (x, y) in xv.iter().zip(&yv) {
+        let p: f64 = x.iter().zip(w.iter()).map(|(a, b)| a * b).sum();
+        ss_res += (y - p).powi(2);
+        ss_tot += (y - mean).powi(2);
+    }
+    Ok(1.0 - ss_res / ss_tot.max(1e-12))
+}
+
+#[cfg(test)]
+mod probe_tests {
+    use super::*;
+
+    fn frames(n: usize, signal: bool) -> (crate::train::FrameBank, Vec<FrameLabels>) {
+        let mut bank = crate::train::FrameBank::default();
+        let mut labels = Vec::new();
+        let slot = 2 * NamedColor::ALL.len() * 3;
+        for i in 0..n {
+            let bearing = ((i * 37) % 101) as f32 / 50.0 - 1.0;
+            let noise = ((i * 53) % 17) as f32 / 17.0;
+            let v: Vec<f32> = (0..4 * 6)
+                .map(|k| {
+                    let d = (k % 6) as f32;
+                    if signal {
+                        bearing * (d + 1.0) + 0.05 * noise
+                    } else {
+                        ((i * 31 + k * 7) % 13) as f32 / 13.0
+                    }
+                })
+                .collect();
+            bank.fine
+                .push(Tensor::from_vec(v, (4, 6), &candle_core::Device::Cpu).unwrap());
+            bank.coarse
+                .push(Tensor::zeros((1, 6), DType::F32, &candle_core::Device::Cpu).unwrap());
+            let mut global = vec![0f32; GLOBAL];
+            global[slot] = 1.0;
+            global[slot + 1] = bearing;
+            labels.push(FrameLabels {
+                cover: vec![0.0; 4],
+                who: vec![None; 4],
+                global,
+            });
+        }
+        (bank, labels)
+    }
+
+    #[test]
+    fn bearing_r2_sees_a_linear_signal_and_no_signal() {
+        let (tb, tl) = frames(80, true);
+        let (vb, vl) = frames(40, true);
+        let r2 = mean_token_bearing_r2((&tb, &tl), (&vb, &vl)).unwrap();
+        assert!(r2 > 0.95, "linear signal: R² {r2}");
+        let (tb, tl) = frames(80, false);
+        let (vb, vl) = frames(40, false);
+        let r2 = mean_token_bearing_r2((&tb, &tl), (&vb, &vl)).unwrap();
+        assert!(r2 < 0.5, "no signal: R² {r2}");
+    }
+}
