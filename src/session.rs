@@ -42,8 +42,18 @@ pub struct SessionState {
 
 impl SessionState {
     /// Appends the tokens of an answered frame, keeping at most `max` frames.
+    /// Only the coarse tokens are kept: a history frame's fine tokens are
+    /// never read again (tracking and VQA see history frames coarse), and
+    /// they are 16× the coarse ones (≈ 11 MB per full 7B session).
     pub fn push_frame(&mut self, tokens: FrameTokens, max: usize) {
-        self.history.push_back(tokens);
+        let fine = tokens
+            .coarse
+            .narrow(0, 0, 0)
+            .unwrap_or_else(|_| tokens.fine.clone());
+        self.history.push_back(FrameTokens {
+            coarse: tokens.coarse,
+            fine,
+        });
         while self.history.len() > max {
             self.history.pop_front();
         }
@@ -221,6 +231,31 @@ impl SessionStore {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn history_keeps_coarse_tokens_only_and_slides() {
+        let store = SessionStore::new(Duration::from_secs(60), 2);
+        let s = store.create("a".into(), Noise::Zero).expect("session");
+        let mut st = s.state.try_lock().expect("unlocked");
+        let dev = candle_core::Device::Cpu;
+        for i in 0..3 {
+            let coarse = candle_core::Tensor::full(i as f32, (4, 8), &dev).expect("coarse");
+            let fine =
+                candle_core::Tensor::ones((64, 8), candle_core::DType::F32, &dev).expect("fine");
+            st.push_frame(FrameTokens { coarse, fine }, 2);
+        }
+        assert_eq!(st.history.len(), 2);
+        for (k, f) in st.history.iter().enumerate() {
+            assert_eq!(f.coarse.dims(), &[4, 8]);
+            assert_eq!(f.fine.dims(), &[0, 8], "fine tokens dropped");
+            let v: f32 = f
+                .coarse
+                .mean_all()
+                .and_then(|t| t.to_scalar())
+                .expect("value");
+            assert_eq!(v, (k + 1) as f32, "oldest frame slid out");
+        }
+    }
 
     #[test]
     fn cap_refuses_then_frees_expired() {
