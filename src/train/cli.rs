@@ -294,9 +294,14 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         (&bank, &data.labels),
         (&val_bank, &val.labels),
     )?;
+    let r2_fit = crate::train::pretrain::mean_token_bearing_r2(
+        (&bank, &data.labels),
+        (&bank, &data.labels),
+    )?;
     tracing::info!(
         r2,
-        "nearest person's bearing from the mean fine token (held-out R²)"
+        r2_fit,
+        "nearest person's bearing from the mean fine token (R² held-out, in-sample)"
     );
     let flat: Vec<Vec<f32>> = trajs
         .iter()
@@ -380,7 +385,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         "pretrain": {
             "steps_run": pre_rows.len(), "batch": a.pretrain_batch, "lr": a.pretrain_lr,
             "last50_loss": tail_mean(|r| r.loss), "last50_colour_acc": tail_mean(|r| r.colour_acc),
-            "mean_token_bearing_r2": r2,
+            "mean_token_bearing_r2": r2, "mean_token_bearing_r2_in_sample": r2_fit,
         },
         "seed": a.seed, "episodes_per_task": a.episodes, "max_steps": a.max_steps,
         "perturb": a.perturb, "frames": bank.len(), "val_samples": val.track.len(), "track_samples": data.track.len(),
