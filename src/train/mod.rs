@@ -312,8 +312,8 @@ pub fn batch_loss(
     })
 }
 
-/// Variables the optimiser updates: everything but the frozen vision tower and the anchors.
-pub fn trainable_vars(model: &TrackVla) -> Result<Vec<(String, Var)>> {
+/// The model's variables whose names pass `keep`, sorted by name.
+pub fn vars_where(model: &TrackVla, keep: impl Fn(&str) -> bool) -> Result<Vec<(String, Var)>> {
     let map = model
         .var_map()
         .ok_or_else(|| Error::Invalid("training needs a model built from variables".into()))?;
@@ -323,13 +323,18 @@ pub fn trainable_vars(model: &TrackVla) -> Result<Vec<(String, Var)>> {
         .map_err(|_| Error::Invalid("variable map poisoned".into()))?;
     let mut v: Vec<(String, Var)> = data
         .iter()
-        .filter(|(k, _)| {
-            !k.starts_with("model.vision_tower.") && !k.ends_with("action_head.anchors")
-        })
+        .filter(|(k, _)| keep(k))
         .map(|(k, v)| (k.clone(), v.clone()))
         .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     Ok(v)
+}
+
+/// Variables the optimiser updates: everything but the frozen vision tower and the anchors.
+pub fn trainable_vars(model: &TrackVla) -> Result<Vec<(String, Var)>> {
+    vars_where(model, |k| {
+        !k.starts_with(pretrain::TOWER_PREFIX) && !k.ends_with("action_head.anchors")
+    })
 }
 
 /// Replaces the head's anchors `(M, Nw, 3)` by `centres` (e.g. from [`kmeans::kmeans_pp`]).

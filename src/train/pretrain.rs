@@ -184,20 +184,7 @@ pub struct PretrainRow {
 
 /// The tower's variables (sorted by name).
 pub fn tower_vars(model: &TrackVla) -> Result<Vec<(String, Var)>> {
-    let map = model
-        .var_map()
-        .ok_or_else(|| Error::Invalid("pre-training needs a model built from variables".into()))?;
-    let data = map
-        .data()
-        .lock()
-        .map_err(|_| Error::Invalid("variable map poisoned".into()))?;
-    let mut v: Vec<(String, Var)> = data
-        .iter()
-        .filter(|(k, _)| k.starts_with(TOWER_PREFIX))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    Ok(v)
+    crate::train::vars_where(model, |k| k.starts_with(TOWER_PREFIX))
 }
 
 /// Copies every tower variable of `from` into `to` (same architecture).
