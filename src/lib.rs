@@ -37,8 +37,8 @@ pub use error::{Error, Result};
 /// Keeps large tensor buffers on glibc's heap instead of fresh mmaps: every
 /// candle op allocates its output, and with the default dynamic threshold
 /// each multi-megabyte buffer is mmapped, page-faulted and unmapped again
-/// (measured ≈ 30 % of a training step). Call once at start-up; a no-op on
-/// other platforms.
+/// (issue 5 reports ≈ 30 % of a training step; not re-measured here). Call
+/// once at start-up; a no-op on other platforms.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets allocator parameters; it is called before

@@ -208,22 +208,30 @@ pub fn resize_bicubic(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
         .unwrap_or_else(|| RgbImage::new(out_w as u32, out_h as u32))
 }
 
+/// Geometry of [`resize_center_crop`] for a `w`×`h` frame: the resized size
+/// `(nw, nh)` and the crop's `(left, top)` in it.
+pub fn crop_geometry(w: usize, h: usize, size: usize) -> (usize, usize, usize, usize) {
+    let (nw, nh) = if w <= h {
+        (size, ((size * h) as f64 / w.max(1) as f64) as usize)
+    } else {
+        (((size * w) as f64 / h.max(1) as f64) as usize, size)
+    };
+    let top = ((nh as f64 - size as f64) / 2.0).round_ties_even() as usize;
+    let left = ((nw as f64 - size as f64) / 2.0).round_ties_even() as usize;
+    (nw, nh, left, top)
+}
+
 /// Short side → `size` (long side truncated, as torchvision), then the central `size`² crop.
 pub fn resize_center_crop(img: &RgbImage, size: usize) -> RgbImage {
     let (w, h) = (img.width() as usize, img.height() as usize);
-    let (nw, nh) = if w <= h {
-        (size, ((size * h) as f64 / w as f64) as usize)
-    } else {
-        (((size * w) as f64 / h as f64) as usize, size)
-    };
+    let (nw, nh, left, top) = crop_geometry(w, h, size);
     let resized = if (nw, nh) == (w, h) {
         img.clone()
     } else {
         resize_bicubic(img, nw, nh)
     };
-    let top = ((nh as f64 - size as f64) / 2.0).round_ties_even() as u32;
-    let left = ((nw as f64 - size as f64) / 2.0).round_ties_even() as u32;
-    image::imageops::crop_imm(&resized, left, top, size as u32, size as u32).to_image()
+    image::imageops::crop_imm(&resized, left as u32, top as u32, size as u32, size as u32)
+        .to_image()
 }
 
 /// The vision tower's input transform, from decoded RGB to normalised CHW.
@@ -245,9 +253,21 @@ impl Preprocessor {
 
     /// RGB image of any size → pixel values `(3, S, S)` f32.
     pub fn forward(&self, img: &RgbImage, device: &Device) -> Result<Tensor> {
+        self.normalise(&resize_center_crop(img, self.image_size), device)
+    }
+
+    /// An already cropped `S`×`S` image → pixel values `(3, S, S)` f32 (the
+    /// second half of [`Preprocessor::forward`]; training caches crops).
+    pub fn normalise(&self, crop: &RgbImage, device: &Device) -> Result<Tensor> {
         let s = self.image_size;
-        let crop = resize_center_crop(img, s);
         let raw = crop.as_raw();
+        if raw.len() != s * s * 3 {
+            return Err(Error::Invalid(format!(
+                "crop is {}x{}, the tower takes {s}x{s}",
+                crop.width(),
+                crop.height()
+            )));
+        }
         let mut chw = vec![0f32; 3 * s * s];
         for i in 0..s * s {
             for c in 0..3 {

@@ -92,15 +92,10 @@ pub fn encode_frames(
     batch: usize,
 ) -> Result<FrameBank> {
     let mut bank = FrameBank::default();
-    let cfg = &model.config.vision;
     for chunk in crops.chunks(batch.max(1)) {
         let refs: Vec<&image::RgbImage> = chunk.iter().collect();
-        let px = crate::train::pretrain::crops_to_pixels(&refs, cfg, model)?;
-        let enc = model.encode_pixels(px)?;
-        for f in enc.frames()? {
-            bank.coarse.push(f.coarse.detach());
-            bank.fine.push(f.fine.detach());
-        }
+        let px = crate::train::pretrain::crops_to_pixels(&refs, model)?;
+        bank.push_encoded(&model.encode_pixels(px)?)?;
     }
     Ok(bank)
 }
@@ -198,7 +193,6 @@ fn episode(
     let mut renderer = Renderer::new(cfg.camera);
     let mut expert = Expert::default();
     let mut judge = Judge::new(cfg.max_steps);
-    let first = out.crops.len();
     let mut labels = Vec::new();
     let mut centres: Vec<Option<usize>> = Vec::new();
     let mut vqa_here: Vec<(usize, Vec<usize>, String, String)> = Vec::new();
@@ -254,7 +248,7 @@ fn episode(
             break;
         }
     }
-    let ids: Vec<usize> = (first..out.crops.len()).collect();
+    let ids: Vec<usize> = (0..out.crops.len()).collect();
     for (t, wps) in labels.into_iter().enumerate() {
         if t.is_multiple_of(opts.track_stride.max(1)) {
             out.track.push(TrackItem {

@@ -33,7 +33,11 @@ pub struct FrameBank {
 impl FrameBank {
     /// Encodes `images` with the model's frozen tower and appends them; returns their ids.
     pub fn add(&mut self, model: &TrackVla, images: &[image::RgbImage]) -> Result<Vec<usize>> {
-        let enc = model.encode_images(images)?;
+        self.push_encoded(&model.encode_images(images)?)
+    }
+
+    /// Appends already encoded frames (detached); returns their ids.
+    pub fn push_encoded(&mut self, enc: &crate::model::EncodedFrames) -> Result<Vec<usize>> {
         let first = self.coarse.len();
         for f in enc.frames()? {
             self.coarse.push(f.coarse.detach());
@@ -86,14 +90,6 @@ pub struct TrainOptions {
     /// Training timesteps are drawn from U{0..t_max-1}.
     pub t_max: usize,
     pub seed: u64,
-    /// Weight of an auxiliary plan regression from the condition (a linear
-    /// probe on the LLM's last hidden state, not part of the checkpoint),
-    /// fading linearly to 0 over `aux_steps`. It breaks the symmetry of the
-    /// start: while the condition hardly depends on the frames, the anchor
-    /// classifier can only learn the marginal and sends the LLM almost no
-    /// signal; a direct regression of the expert plan does. 0 = SPEC loss only.
-    pub aux_weight: f64,
-    pub aux_steps: usize,
 }
 
 impl Default for TrainOptions {
@@ -110,8 +106,6 @@ impl Default for TrainOptions {
             alpha: 1.0,
             t_max: 50,
             seed: 0,
-            aux_weight: 0.0,
-            aux_steps: 0,
         }
     }
 }
@@ -134,8 +128,6 @@ pub struct BatchLoss {
     pub mse: f32,
     pub bce: f32,
     pub text: f32,
-    /// The auxiliary regression loss (unweighted; 0 when off).
-    pub aux: f32,
 }
 
 /// Index of the anchor nearest to a trajectory: mean L2 distance of the (x, y) waypoints.
@@ -171,7 +163,6 @@ pub fn batch_loss(
     track: &[&TrackItem],
     vqa: &[&VqaItem],
     opts: &TrainOptions,
-    aux: Option<(&candle_nn::Linear, f64)>,
     rng: &mut impl Rng,
 ) -> Result<BatchLoss> {
     let head = model.action_head().ok_or(Error::NoActionHead)?;
@@ -206,7 +197,7 @@ pub fn batch_loss(
 
     // Tracking: condition = last position of each tracking sample.
     let bt = track.len();
-    let (mut track_loss, mut mse_v, mut bce_v, mut aux_v) = (None, 0f32, 0f32, 0f32);
+    let (mut track_loss, mut mse_v, mut bce_v) = (None, 0f32, 0f32);
     if bt > 0 {
         let cfg = head.config();
         let (m, nw) = (cfg.num_anchors, cfg.num_waypoints);
@@ -261,20 +252,12 @@ pub fn batch_loss(
             .broadcast_as((bt, 1, nw * 3))?
             .contiguous()?;
         let x0p = x0.gather(&idx, 1)?.squeeze(1)?;
-        let mse = (x0p - &gt)?.sqr()?.mean_all()?;
+        let mse = (x0p - gt)?.sqr()?.mean_all()?;
         let y = Tensor::from_vec(onehot, (bt, m), &dev)?.to_dtype(dt)?;
         let bce = ((softplus(&scores)? - (&scores * &y)?)?.sum_all()? / bt as f64)?;
         mse_v = mse.to_dtype(DType::F32)?.to_scalar::<f32>()?;
         bce_v = bce.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-        let mut tl = (mse + (bce * opts.lambda)?)?;
-        if let Some((probe, w)) = aux.filter(|(_, w)| *w > 0.0) {
-            use candle_core::Module;
-            let pred = probe.forward(&cond.to_dtype(DType::F32)?)?;
-            let la = (pred - gt.to_dtype(DType::F32)?)?.sqr()?.mean_all()?;
-            aux_v = la.to_scalar::<f32>()?;
-            tl = (tl.to_dtype(DType::F32)? + (la * w)?)?;
-        }
-        track_loss = Some(tl);
+        track_loss = Some((mse + (bce * opts.lambda)?)?);
     }
 
     // Text: cross-entropy of every answer token (EOS included).
@@ -308,7 +291,6 @@ pub fn batch_loss(
         mse: mse_v,
         bce: bce_v,
         text: text_v,
-        aux: aux_v,
     })
 }
 
@@ -374,7 +356,6 @@ pub struct LogRow {
     pub mse: f32,
     pub bce: f32,
     pub text: f32,
-    pub aux: f32,
     pub secs: f64,
 }
 
@@ -389,21 +370,7 @@ pub fn train(
     deadline: Option<std::time::Instant>,
     mut on_step: impl FnMut(&LogRow),
 ) -> Result<Vec<LogRow>> {
-    let mut vars: Vec<Var> = trainable_vars(model)?.into_iter().map(|(_, v)| v).collect();
-    let probe_map = candle_nn::VarMap::new();
-    let probe = if opts.aux_weight > 0.0 {
-        let head = model.action_head().ok_or(Error::NoActionHead)?.config();
-        let vb = candle_nn::VarBuilder::from_varmap(&probe_map, DType::F32, model.device());
-        let p = candle_nn::linear(
-            model.config.llm.hidden_size,
-            head.num_waypoints * 3,
-            vb.pp("aux_probe"),
-        )?;
-        vars.extend(probe_map.all_vars());
-        Some(p)
-    } else {
-        None
-    };
+    let vars: Vec<Var> = trainable_vars(model)?.into_iter().map(|(_, v)| v).collect();
     let mut opt = AdamW::new(
         vars,
         ParamsAdamW {
@@ -428,16 +395,7 @@ pub fn train(
         let vb: Vec<&VqaItem> = (0..opts.batch_vqa.min(vqa.len()))
             .map(|_| &vqa[rng.random_range(0..vqa.len())])
             .collect();
-        let w = opts.aux_weight * (1.0 - step as f64 / opts.aux_steps.max(1) as f64).max(0.0);
-        let l = batch_loss(
-            model,
-            bank,
-            &tb,
-            &vb,
-            opts,
-            probe.as_ref().map(|p| (p, w)),
-            &mut rng,
-        )?;
+        let l = batch_loss(model, bank, &tb, &vb, opts, &mut rng)?;
         opt.backward_step(&l.total)?;
         let row = LogRow {
             step,
@@ -447,7 +405,6 @@ pub fn train(
             mse: l.mse,
             bce: l.bce,
             text: l.text,
-            aux: l.aux,
             secs: t0.elapsed().as_secs_f64(),
         };
         if !row.loss.is_finite() {

@@ -15,6 +15,7 @@ use rand::{Rng, SeedableRng};
 
 use crate::config::VisionConfig;
 use crate::error::{Error, Result};
+use crate::model::preprocess::{crop_geometry, Preprocessor};
 use crate::model::TrackVla;
 use crate::sim::people::{Appearance, Gender, NamedColor};
 
@@ -77,18 +78,11 @@ pub fn frame_labels(
     people: &[PersonLabel],
 ) -> FrameLabels {
     let s = cfg.image_size;
-    // Same geometry as `resize_center_crop`: short side → s, central crop.
-    let (nw, nh) = if w <= h {
-        (s, ((s * h) as f64 / w.max(1) as f64) as usize)
-    } else {
-        (((s * w) as f64 / h.max(1) as f64) as usize, s)
-    };
-    let left = ((nw as f64 - s as f64) / 2.0).round_ties_even();
-    let top = ((nh as f64 - s as f64) / 2.0).round_ties_even();
+    let (nw, nh, left, top) = crop_geometry(w, h, s);
+    let (left, top) = (left as f64, top as f64);
     let cell = s / grid.max(1);
     let n = grid * grid;
-    let mut counts = vec![[0u32; 256]; 0];
-    counts.resize(n, [0u32; 256]);
+    let mut counts = vec![[0u32; 256]; n];
     let mut cover = vec![0f32; n];
     // Per person id: visible crop pixels and the sum of their columns.
     let mut seen = [(0u32, 0f64); 256];
@@ -199,29 +193,15 @@ pub fn copy_tower(from: &TrackVla, to: &TrackVla) -> Result<()> {
     Ok(())
 }
 
-/// Normalised pixel values `(F, 3, S, S)` of preprocessed `S`×`S` crops
-/// (what [`crate::model::preprocess::Preprocessor`] does after cropping).
-pub fn crops_to_pixels(
-    crops: &[&image::RgbImage],
-    cfg: &VisionConfig,
-    model: &TrackVla,
-) -> Result<Tensor> {
-    let s = cfg.image_size;
-    let mut v = vec![0f32; crops.len() * 3 * s * s];
-    for (f, im) in crops.iter().enumerate() {
-        let raw = im.as_raw();
-        if raw.len() != s * s * 3 {
-            return Err(Error::Invalid(format!("crop is not {s}x{s}")));
-        }
-        let base = f * 3 * s * s;
-        for i in 0..s * s {
-            for c in 0..3 {
-                v[base + c * s * s + i] =
-                    (raw[i * 3 + c] as f32 / 255.0 - cfg.image_mean[c]) / cfg.image_std[c];
-            }
-        }
-    }
-    Ok(Tensor::from_vec(v, (crops.len(), 3, s, s), model.device())?)
+/// Pixel values `(F, 3, S, S)` of cached centre crops, normalised as the
+/// model's preprocessor does.
+pub fn crops_to_pixels(crops: &[&image::RgbImage], model: &TrackVla) -> Result<Tensor> {
+    let pre = Preprocessor::new(&model.config.vision);
+    let px = crops
+        .iter()
+        .map(|im| pre.normalise(im, model.device()))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Tensor::stack(&px, 0)?)
 }
 
 /// Trains the tower of `model` (and a throw-away linear probe) on `crops`
@@ -275,7 +255,7 @@ pub fn pretrain_tower(
             .map(|_| rng.random_range(0..crops.len()))
             .collect();
         let batch: Vec<&image::RgbImage> = idx.iter().map(|i| &crops[*i]).collect();
-        let px = crops_to_pixels(&batch, &cfg, model)?;
+        let px = crops_to_pixels(&batch, model)?;
         let fine = model.encode_pixels(px)?.fine; // (B, n, C)
         let (b, n, _) = fine.dims3()?;
         let out = probe.forward(&fine.reshape((b * n, c))?)?; // (B·n, OUT)
