@@ -113,6 +113,14 @@ fn training_learns_a_colour_conditioned_policy_and_answer() {
     let last: f32 = log[log.len() - 10..].iter().map(|r| r.loss).sum::<f32>() / 10.0;
     eprintln!("loss {first:.3} → {last:.3}; last row {:?}", log.last());
     assert!(last < 0.3 * first, "loss {first} → {last}");
+    // The offline checks `trackvla train` reports see the same.
+    let v = train::validate(&model, &bank, &track, 4).unwrap();
+    assert!(
+        v.side_acc > 0.99 && v.final_err_m < 0.5 * v.const_final_err_m,
+        "{v:?}"
+    );
+    let acc = train::vqa_accuracy(&model, &bank, &vqa).unwrap();
+    assert_eq!((acc.questions, acc.accuracy), (2, 1.0), "{acc:?}");
 
     // Round trip through a checkpoint folder, then check behaviour with the inference path.
     let dir = tempfile::tempdir().unwrap();
@@ -150,7 +158,9 @@ fn tower_pretraining_learns_cell_colours() {
     use trackvla::train::pretrain::{
         frame_labels, pretrain_tower, tower_vars, PersonLabel, PretrainOptions,
     };
-    let cfg = TrackVlaConfig::from_file(&fixtures().join("ckpt-f32/config.json")).unwrap();
+    let mut cfg = TrackVlaConfig::from_file(&fixtures().join("ckpt-f32/config.json")).unwrap();
+    // Wide enough for the target token's label channels.
+    cfg.vision.hidden_size = trackvla::train::pretrain::TARGET_DIMS.div_ceil(8) * 8;
     let model = load_random_with_tokenizer(
         cfg.clone(),
         tokenizers::Tokenizer::from_bytes(

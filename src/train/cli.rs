@@ -15,7 +15,7 @@ use crate::model::loader::{load_for_training, LoadOptions, PRESET_TOKENIZER};
 use crate::sim::episode::Task;
 use crate::sim::people::NamedColor;
 use crate::train::data::{collect, encode_frames, CollectOptions};
-use crate::train::pretrain::{copy_tower, pretrain_tower, PretrainOptions};
+use crate::train::pretrain::{cell_targets, copy_tower, pretrain_tower, PretrainOptions};
 use crate::train::{kmeans, set_anchors, train, validate, vocab, TrainOptions};
 
 /// A progress bar over `n` items of a `stage`.
@@ -57,6 +57,14 @@ pub struct TrainArgs {
     /// Tracking samples per step (as many VQA samples: 1:1).
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
+    /// λ, the weight of the anchor classification loss (SPEC §1: 100; other
+    /// values are for diagnostics).
+    #[arg(long, default_value_t = 100.0)]
+    pub lambda: f64,
+    /// VQA samples per step (default: as many as `--batch`, the 1:1;
+    /// other values are for diagnostics).
+    #[arg(long)]
+    pub vqa_batch: Option<usize>,
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
     /// Largest heading perturbation (rad) of the executed expert plans.
@@ -79,6 +87,32 @@ pub struct TrainArgs {
     /// Run the held-out check every N optimiser steps (0: only at the end).
     #[arg(long, default_value_t = 250)]
     pub val_every: usize,
+    /// Diagnostic: replace every frame's tokens by the tower's pre-training
+    /// targets computed from the renderer's labels (a perfect tower), to tell
+    /// tower problems from LLM / head problems. The checkpoint is then useless
+    /// on real frames.
+    #[arg(long)]
+    pub oracle_tokens: bool,
+}
+
+/// Overwrites the cached tokens of every frame with its [`cell_targets`]
+/// (fine) and their average pooling (coarse).
+fn oracle_tokens(
+    bank: &mut crate::train::FrameBank,
+    labels: &[crate::train::pretrain::FrameLabels],
+    c: usize,
+    fine: usize,
+    coarse: usize,
+    dev: &candle_core::Device,
+) -> anyhow::Result<()> {
+    let k = fine / coarse.max(1);
+    for (i, l) in labels.iter().enumerate().take(bank.len()) {
+        let t = cell_targets(l, c);
+        let f = candle_core::Tensor::from_vec(t, (coarse, k, coarse, k, c), dev)?;
+        bank.coarse[i] = f.mean(3)?.mean(1)?.reshape((coarse * coarse, c))?;
+        bank.fine[i] = f.reshape((fine * fine, c))?;
+    }
+    Ok(())
 }
 
 /// Every word the simulator's language can produce, so held-out text has no unknowns.
@@ -253,8 +287,8 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
                 bar.inc(1);
                 if r.step % 10 == 0 {
                     bar.set_message(format!(
-                        "loss {:.3} (cover {:.3} colour {:.3} acc {:.2} global {:.3})",
-                        r.loss, r.cover, r.colour, r.colour_acc, r.global
+                        "loss {:.4} (cover {:.4} colour {:.4} acc {:.2} frame {:.4} rest {:.4})",
+                        r.loss, r.cover, r.colour, r.colour_acc, r.frame, r.rest
                     ));
                 }
                 if let Ok(s) = serde_json::to_string(r) {
@@ -288,8 +322,17 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let model = load_for_training(cfg.clone(), tok, &opts)?;
     copy_tower(&collector, &model)?;
     drop(collector);
-    let bank = encode_frames(&model, &data.crops, 32)?;
-    let val_bank = encode_frames(&model, &val.crops, 32)?;
+    let mut bank = encode_frames(&model, &data.crops, 32)?;
+    let mut val_bank = encode_frames(&model, &val.crops, 32)?;
+    if a.oracle_tokens {
+        let c = cfg.vision.hidden_size;
+        for (b, labels) in [(&mut bank, &data.labels), (&mut val_bank, &val.labels)] {
+            oracle_tokens(b, labels, c, grid, cfg.pooling.coarse_grid, model.device())?;
+        }
+        tracing::warn!(
+            "diagnostic run: the LLM sees the renderer's perfect tokens, not the tower's"
+        );
+    }
     let r2 = crate::train::pretrain::mean_token_bearing_r2(
         (&bank, &data.labels),
         (&val_bank, &val.labels),
@@ -298,9 +341,15 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         (&bank, &data.labels),
         (&bank, &data.labels),
     )?;
+    let r2_ceiling = crate::train::pretrain::target_bearing_r2(
+        &data.labels,
+        &val.labels,
+        cfg.vision.hidden_size,
+    )?;
     tracing::info!(
         r2,
         r2_fit,
+        r2_ceiling,
         "nearest person's bearing from the mean fine token (R² held-out, in-sample)"
     );
     let flat: Vec<Vec<f32>> = trajs
@@ -314,7 +363,8 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let topts = TrainOptions {
         steps: a.steps,
         batch_track: a.batch,
-        batch_vqa: a.batch,
+        batch_vqa: a.vqa_batch.unwrap_or(a.batch),
+        lambda: a.lambda,
         lr: a.lr,
         warmup_steps: (a.steps / 30).max(10),
         seed: a.seed,
@@ -323,6 +373,29 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let log_path = a.out.join("train_log.jsonl");
     let mut val_log = std::fs::File::create(a.out.join("val_log.jsonl"))?;
     let mut log_file = std::io::BufWriter::new(std::fs::File::create(&log_path)?);
+    let log_val = |step: usize, v: &crate::train::Validation, out: &mut std::fs::File| {
+        tracing::info!(
+            step,
+            anchor_acc = v.anchor_acc,
+            final_err_m = v.final_err_m,
+            const_err_m = v.const_final_err_m,
+            positive_err_m = v.positive_final_err_m,
+            side_acc = v.side_acc,
+            cond_r2 = v.cond_r2_lateral,
+            "held-out"
+        );
+        if let Ok(s) = serde_json::to_string(&serde_json::json!({"step": step, "validation": v})) {
+            let _ = writeln!(out, "{s}");
+            let _ = out.flush();
+        }
+    };
+    if a.val_every > 0 {
+        log_val(
+            0,
+            &validate(&model, &val_bank, &val.track, 16)?,
+            &mut val_log,
+        );
+    }
     let bar = progress(a.steps, "train", "steps");
     let deadline = t_start + Duration::from_secs_f64(a.minutes * 60.0);
     let rows = train(
@@ -342,22 +415,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             }
             if a.val_every > 0 && (r.step + 1) % a.val_every == 0 {
                 match validate(&model, &val_bank, &val.track, 16) {
-                    Ok(v) => {
-                        tracing::info!(
-                            step = r.step + 1,
-                            anchor_acc = v.anchor_acc,
-                            final_err_m = v.final_err_m,
-                            const_err_m = v.const_final_err_m,
-                            side_acc = v.side_acc,
-                            "held-out"
-                        );
-                        if let Ok(s) = serde_json::to_string(
-                            &serde_json::json!({"step": r.step + 1, "validation": v}),
-                        ) {
-                            let _ = writeln!(val_log, "{s}");
-                            let _ = val_log.flush();
-                        }
-                    }
+                    Ok(v) => log_val(r.step + 1, &v, &mut val_log),
                     Err(e) => tracing::warn!("validation failed: {e}"),
                 }
             }
@@ -375,6 +433,14 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         "held-out: {} samples, anchor acc {:.3}, final-waypoint error {:.3} m (constant plan {:.3} m), side acc {:.3}",
         v.samples, v.anchor_acc, v.final_err_m, v.const_final_err_m, v.side_acc
     );
+    let vqa = crate::train::vqa_accuracy(&model, &val_bank, &val.vqa)?;
+    eprintln!(
+        "held-out VQA: {} questions, accuracy {:.3}",
+        vqa.questions, vqa.accuracy
+    );
+    for (q, n, acc) in &vqa.per_question {
+        eprintln!("  {acc:.3} ({n:3}) {q}");
+    }
     let pre_last = pre_rows.len().saturating_sub(50);
     let pre_tail = &pre_rows[pre_last..];
     let tail_mean = |f: fn(&crate::train::pretrain::PretrainRow) -> f32| {
@@ -382,10 +448,12 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     };
     let meta = serde_json::json!({
         "validation": v,
+        "vqa": vqa,
         "pretrain": {
             "steps_run": pre_rows.len(), "batch": a.pretrain_batch, "lr": a.pretrain_lr,
             "last50_loss": tail_mean(|r| r.loss), "last50_colour_acc": tail_mean(|r| r.colour_acc),
             "mean_token_bearing_r2": r2, "mean_token_bearing_r2_in_sample": r2_fit,
+            "target_bearing_r2": r2_ceiling,
         },
         "seed": a.seed, "episodes_per_task": a.episodes, "max_steps": a.max_steps,
         "perturb": a.perturb, "frames": bank.len(), "val_samples": val.track.len(), "track_samples": data.track.len(),
@@ -402,5 +470,54 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         rows.len(),
         t_start.elapsed().as_secs_f64() / 60.0
     );
+    Ok(())
+}
+
+/// Flags of `trackvla vqa-eval`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct VqaEvalArgs {
+    /// Checkpoint folder or preset.
+    #[arg(long, default_value = "weights/tiny")]
+    pub model: String,
+    /// Expert episodes per task whose recognition questions are asked.
+    #[arg(long, default_value_t = 10)]
+    pub episodes: usize,
+    /// Episode seed (training uses 0..=99 and their held-out derivations).
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Print the result as one JSON line.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Held-out recognition accuracy of a checkpoint: the simulator's questions
+/// about expert episodes of `--seed`, answered from the frames by greedy decoding.
+pub fn vqa_eval_main(a: VqaEvalArgs) -> anyhow::Result<()> {
+    let model = crate::model::loader::load_model(&a.model, &LoadOptions::default())?;
+    let copts = CollectOptions {
+        episodes: a.episodes,
+        seed: a.seed,
+        perturb: 0.0,
+        track_stride: usize::MAX,
+        ..Default::default()
+    };
+    let bar = progress(a.episodes * copts.tasks.len(), "collect", "episodes");
+    let data = collect(
+        &model.config.vision,
+        model.config.pooling.fine_grid,
+        &copts,
+        || bar.inc(1),
+    )?;
+    bar.finish();
+    let bank = encode_frames(&model, &data.crops, 32)?;
+    let acc = crate::train::vqa_accuracy(&model, &bank, &data.vqa)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&acc)?);
+    } else {
+        println!("{} questions, accuracy {:.3}", acc.questions, acc.accuracy);
+        for (q, n, k) in &acc.per_question {
+            println!("  {k:.3} ({n:4}) {q}");
+        }
+    }
     Ok(())
 }

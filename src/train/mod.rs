@@ -428,9 +428,18 @@ pub struct Validation {
     pub final_err_m: f64,
     /// The same for the best constant plan (the mean expert plan): the bar to beat.
     pub const_final_err_m: f64,
+    /// The same for the denoised trajectory of the anchor nearest the expert
+    /// plan: the regression's error with a perfect classifier.
+    pub positive_final_err_m: f64,
     /// Share of samples where the model's last waypoint turns to the same
     /// side as the expert's (expert |y| > 0.3 m only).
     pub side_acc: f64,
+    /// How much of the expert's lateral offset (last waypoint y) is linearly
+    /// in the condition (the LLM's last hidden state): ridge R², fitted on
+    /// the first half of the samples, scored on the second (other episodes).
+    /// Tells a condition without the target's position (the LLM's fault)
+    /// from a head that does not use it.
+    pub cond_r2_lateral: f64,
 }
 
 /// Runs [`Validation`] over `items` in batches of `batch`.
@@ -466,6 +475,8 @@ pub fn validate(
         mean[1] += l[1] as f64 / n as f64;
     }
     let (mut hit, mut err, mut cerr, mut side, mut sided) = (0usize, 0f64, 0f64, 0usize, 0usize);
+    let (mut conds, mut lateral) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let mut perr = 0f64;
     for chunk in items.chunks(batch.max(1)) {
         let hists: Vec<Vec<crate::model::FrameTokens>> = chunk
             .iter()
@@ -482,8 +493,24 @@ pub fn validate(
             })
             .collect();
         for (it, out) in chunk.iter().zip(model.track_batch(&reqs)?) {
-            if out.best_index == nearest_anchor(&anchors, &it.waypoints) {
+            let mut c: Vec<f64> = out
+                .last_hidden
+                .to_dtype(DType::F32)?
+                .to_vec1::<f32>()?
+                .into_iter()
+                .map(f64::from)
+                .collect();
+            c.push(1.0);
+            conds.push(c);
+            lateral.push(last(&it.waypoints)[1] as f64);
+            let pos = nearest_anchor(&anchors, &it.waypoints);
+            if out.best_index == pos {
                 hit += 1;
+            }
+            let trajs = out.trajectories.to_dtype(DType::F32)?.to_vec3::<f32>()?;
+            if let Some(w) = trajs.get(pos).and_then(|t| t.last()) {
+                let g = last(&it.waypoints);
+                perr += (((w[0] - g[0]).powi(2) + (w[1] - g[1]).powi(2)) as f64).sqrt();
             }
             let (p, g) = (last(&out.best), last(&it.waypoints));
             err += (((p[0] - g[0]).powi(2) + (p[1] - g[1]).powi(2)) as f64).sqrt();
@@ -501,6 +528,86 @@ pub fn validate(
         anchor_acc: hit as f64 / n as f64,
         final_err_m: err / n as f64,
         const_final_err_m: cerr / n as f64,
+        positive_final_err_m: perr / n as f64,
         side_acc: side as f64 / sided.max(1) as f64,
+        cond_r2_lateral: {
+            // Alternate blocks of 20 consecutive samples (≈ 10 s of an episode).
+            let fold = |k: usize| -> (Vec<Vec<f64>>, Vec<f64>) {
+                (0..n)
+                    .filter(|i| (i / 20) % 2 == k)
+                    .map(|i| (conds[i].clone(), lateral[i]))
+                    .unzip()
+            };
+            let ((mut xa, ya), (mut xb, yb)) = (fold(0), fold(1));
+            // Features standardised on the fitting fold, so the penalty (strong:
+            // a few hundred samples of a 128+-wide state) does not erase
+            // informative directions of small variance.
+            standardise(&mut xa, &mut xb);
+            crate::train::pretrain::ridge_r2((&xa, &ya), (&xb, &yb), 0.1)?
+        },
+    })
+}
+
+/// Scales every column but the last (the intercept) of `fit` to zero mean and
+/// unit variance, and applies the same map to `other`.
+fn standardise(fit: &mut [Vec<f64>], other: &mut [Vec<f64>]) {
+    let (n, d) = (fit.len().max(1) as f64, fit.first().map_or(0, |r| r.len()));
+    for j in 0..d.saturating_sub(1) {
+        let mean = fit.iter().map(|r| r[j]).sum::<f64>() / n;
+        let var = fit.iter().map(|r| (r[j] - mean).powi(2)).sum::<f64>() / n;
+        let sd = var.sqrt().max(1e-9);
+        for r in fit.iter_mut().chain(other.iter_mut()) {
+            r[j] = (r[j] - mean) / sd;
+        }
+    }
+}
+
+/// Held-out recognition accuracy: exact match of the greedy answer, overall
+/// and per question (questions with numbers or colours folded into a template).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct VqaAccuracy {
+    pub questions: usize,
+    pub accuracy: f64,
+    /// (question template, count, accuracy), sorted by template.
+    pub per_question: Vec<(String, usize, f64)>,
+}
+
+/// Runs every item of `items` through [`TrackVla::vqa`] on the cached tokens.
+pub fn vqa_accuracy(model: &TrackVla, bank: &FrameBank, items: &[VqaItem]) -> Result<VqaAccuracy> {
+    let colours: Vec<&str> = crate::sim::people::NamedColor::ALL
+        .iter()
+        .map(|c| c.name())
+        .collect();
+    let mut per: std::collections::BTreeMap<String, (usize, usize)> = Default::default();
+    let mut hits = 0usize;
+    for it in items {
+        let frames: Vec<crate::model::FrameTokens> = it
+            .frames
+            .iter()
+            .map(|i| crate::model::FrameTokens {
+                coarse: bank.coarse[*i].clone(),
+                fine: bank.fine[*i].clone(),
+            })
+            .collect();
+        let out = model.vqa(&frames, &it.question)?;
+        let ok = out.answer.trim().eq_ignore_ascii_case(it.answer.trim());
+        hits += ok as usize;
+        let template = it
+            .question
+            .split(' ')
+            .map(|w| if colours.contains(&w) { "<colour>" } else { w })
+            .collect::<Vec<_>>()
+            .join(" ");
+        let e = per.entry(template).or_default();
+        e.0 += 1;
+        e.1 += ok as usize;
+    }
+    Ok(VqaAccuracy {
+        questions: items.len(),
+        accuracy: hits as f64 / items.len().max(1) as f64,
+        per_question: per
+            .into_iter()
+            .map(|(q, (n, k))| (q, n, k as f64 / n.max(1) as f64))
+            .collect(),
     })
 }

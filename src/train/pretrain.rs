@@ -4,13 +4,15 @@
 //! seeded random tower does not, and the LLM cannot learn to find the target
 //! in 64 random projections from a few ten thousand samples. So before the
 //! tower is frozen it is trained with dense supervision the renderer gives for
-//! free: for every fine token (the 8×8 grid the LLM sees) whether a person
-//! covers it, and for the person covering it the shirt and pants colour,
-//! gender and distance. A linear probe reads these from the pooled tokens, so
-//! what is learned is linearly available to the projector.
+//! free: every pooled fine token (the 8×8 grid the LLM sees) is regressed onto
+//! a target token ([`cell_targets`]) that is zero where no person is and, where
+//! one is, says how much of the cell they cover, where the cell is, and the
+//! person's shirt and pants colour, gender and distance. Scene appearance
+//! (walls, floors, light) is trained out of the tokens: in the first runs it
+//! dominated the mean of the tokens and the LLM never found the person.
 
-use candle_core::{DType, Module, Tensor, Var, D};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_core::{DType, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::{Rng, SeedableRng};
 
 use crate::config::VisionConfig;
@@ -51,7 +53,7 @@ pub struct FrameLabels {
     pub cover: Vec<f32>,
     /// Per cell: the person covering most of it (≥ [`MIN_SHARE`]), if any.
     pub who: Vec<Option<PersonLabel>>,
-    /// Frame-level summary every token is trained to carry ([`GLOBAL`]
+    /// Frame-level summary, the ground truth of [`mean_token_bearing_r2`] ([`GLOBAL`]
     /// values): for each shirt colour, each pants colour, and the nearest
     /// person: (seen, bearing in the crop ∈ [−1, 1], ln depth).
     pub global: Vec<f32>,
@@ -144,14 +146,66 @@ pub fn frame_labels(
     }
 }
 
-/// Probe outputs per cell: cover logit, shirt (10), pants (10), man logit,
-/// ln depth, and the cell's column and row in [−1, 1]. The position targets
-/// make a person's tokens say where they are in their content, so even an
-/// LLM whose attention is still uniform (as at the start of training) sees
-/// the person's bearing in the mean of the tokens; without them tracking
-/// training sits at the marginal for hundreds of steps.
+/// Layout of the pooled fine token the tower is trained to emit (the first
+/// [`TARGET_DIMS`] channels; every other channel is trained to zero):
+///
+/// - *local* channels, scaled by the cell's person coverage (zero where no
+///   person is): cover, column, row, ln depth, man, shirt and pants one-hot;
+/// - *frame* channels, the same in every cell: the frame summary
+///   ([`FrameLabels::global`]: per shirt colour, per pants colour and for the
+///   nearest person, seen / bearing / ln depth).
+///
+/// The frame channels are there because at the start of LLM training the
+/// last token's attention is nearly uniform over ≈ 280 tokens: a signal that
+/// lives in the few tokens a person covers is diluted fifty-fold (measured:
+/// with *perfect* local tokens tracking did not leave the constant plan in
+/// 500 steps), one present in every token is learned at once. Scene
+/// appearance is trained out of the tokens for the same reason.
 const K: usize = NamedColor::ALL.len();
-const OUT: usize = 1 + K + K + 1 + 1 + 2 + GLOBAL;
+const T_COVER: usize = 0;
+const T_SHIRT: usize = 5;
+const T_PANTS: usize = T_SHIRT + K;
+const T_GLOBAL: usize = T_PANTS + K;
+/// Channels of the target token that carry labels.
+pub const TARGET_DIMS: usize = T_GLOBAL + GLOBAL;
+
+/// The pooled-token targets `(n, c)` of one frame's `n` fine cells, row-major
+/// over the `g × g` grid (all zero if `c` < [`TARGET_DIMS`]).
+pub fn cell_targets(l: &FrameLabels, c: usize) -> Vec<f32> {
+    let n = l.cover.len();
+    let g = (n as f64).sqrt().round().max(1.0) as usize;
+    let mut t = vec![0f32; n * c];
+    if c < TARGET_DIMS {
+        return t;
+    }
+    // Frame channels: bearing as is, ln depth centred, zero where unseen.
+    let mut frame = [0f32; GLOBAL];
+    for (k, v) in l.global.chunks(3).enumerate().take(GLOBAL / 3) {
+        if v.first().copied().unwrap_or(0.0) > 0.5 && v.len() == 3 {
+            frame[3 * k..3 * k + 3].copy_from_slice(&[1.0, v[1], v[2] - 1.0]);
+        }
+    }
+    let to_unit = |k: usize| (2.0 * (k as f32 + 0.5) / g as f32) - 1.0;
+    for j in 0..n {
+        let row = &mut t[j * c..(j + 1) * c];
+        row[T_GLOBAL..T_GLOBAL + GLOBAL].copy_from_slice(&frame);
+        let cov = l.cover[j];
+        if cov <= 0.0 {
+            continue;
+        }
+        let (cx, cy) = (to_unit(j % g), to_unit(j / g));
+        row[T_COVER] = cov;
+        row[1] = cov * cx;
+        row[2] = cov * cy;
+        if let Some(p) = l.who[j] {
+            row[3] = cov * (p.depth.max(0.2).ln() - 1.0);
+            row[4] = if p.man { cov } else { 0.0 };
+            row[T_SHIRT + p.shirt as usize % K] = cov;
+            row[T_PANTS + p.pants as usize % K] = cov;
+        }
+    }
+    t
+}
 
 /// Hyper-parameters of tower pre-training.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -166,13 +220,19 @@ pub struct PretrainOptions {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PretrainRow {
     pub step: usize,
+    /// 4 × label-channel MSE + zero-channel MSE.
     pub loss: f32,
+    /// MSE of the coverage channel.
     pub cover: f32,
+    /// MSE of the shirt and pants one-hot channels.
     pub colour: f32,
-    /// Share of labelled cells whose shirt and pants colours are both right.
+    /// Share of mostly covered cells whose shirt and pants colours (arg-max
+    /// of the one-hot channels) are both right.
     pub colour_acc: f32,
-    /// Frame-summary loss (seen BCE + bearing/depth MSE).
-    pub global: f32,
+    /// MSE of the frame-summary channels.
+    pub frame: f32,
+    /// MSE of the channels trained to zero.
+    pub rest: f32,
     pub secs: f64,
 }
 
@@ -204,8 +264,8 @@ pub fn crops_to_pixels(crops: &[&image::RgbImage], model: &TrackVla) -> Result<T
     Ok(Tensor::stack(&px, 0)?)
 }
 
-/// Trains the tower of `model` (and a throw-away linear probe) on `crops`
-/// with `labels`; returns the log. Stops at `deadline`.
+/// Trains the tower of `model` on `crops` towards [`cell_targets`] of
+/// `labels`; returns the log. Stops at `deadline`.
 pub fn pretrain_tower(
     model: &TrackVla,
     crops: &[image::RgbImage],
@@ -222,11 +282,12 @@ pub fn pretrain_tower(
     let cfg = model.config.vision.clone();
     let dev = model.device().clone();
     let c = cfg.hidden_size;
-    let probe_map = VarMap::new();
-    let vb = VarBuilder::from_varmap(&probe_map, DType::F32, &dev);
-    let probe = candle_nn::linear(c, OUT, vb.pp("probe"))?;
-    let mut vars: Vec<Var> = tower_vars(model)?.into_iter().map(|(_, v)| v).collect();
-    vars.extend(probe_map.all_vars());
+    if c < TARGET_DIMS {
+        return Err(Error::Invalid(format!(
+            "tower width {c} is below the {TARGET_DIMS} target channels"
+        )));
+    }
+    let vars: Vec<Var> = tower_vars(model)?.into_iter().map(|(_, v)| v).collect();
     let mut opt = AdamW::new(
         vars,
         ParamsAdamW {
@@ -258,12 +319,8 @@ pub fn pretrain_tower(
         let px = crops_to_pixels(&batch, model)?;
         let fine = model.encode_pixels(px)?.fine; // (B, n, C)
         let (b, n, _) = fine.dims3()?;
-        let out = probe.forward(&fine.reshape((b * n, c))?)?; // (B·n, OUT)
-        let mut cover = Vec::with_capacity(b * n);
-        let mut rows = Vec::new();
-        let (mut shirt, mut pants, mut man, mut depth) = (vec![], vec![], vec![], vec![]);
-        let mut cell_xy = vec![];
-        let g = (n as f64).sqrt().round().max(1.0) as usize;
+        let mut tgt = Vec::with_capacity(b * n * c);
+        let mut cells = Vec::new(); // (row in B·n, shirt, pants) of labelled cells
         for (bi, i) in idx.iter().enumerate() {
             let l = &labels[*i];
             if l.cover.len() != n {
@@ -272,81 +329,57 @@ pub fn pretrain_tower(
                     l.cover.len()
                 )));
             }
-            cover.extend_from_slice(&l.cover);
+            tgt.extend(cell_targets(l, c));
             for (j, w) in l.who.iter().enumerate() {
-                if let Some(p) = w {
-                    rows.push((bi * n + j) as u32);
-                    shirt.push(p.shirt as u32);
-                    pants.push(p.pants as u32);
-                    man.push(if p.man { 1f32 } else { 0.0 });
-                    depth.push(p.depth.max(0.2).ln());
-                    let (r, c) = (j / g, j % g);
-                    let to_unit = |k: usize| (2.0 * (k as f32 + 0.5) / g as f32) - 1.0;
-                    cell_xy.extend([to_unit(c), to_unit(r)]);
+                if let (Some(p), true) = (w, l.cover[j] >= 0.5) {
+                    cells.push((bi * n + j, p.shirt as usize, p.pants as usize));
                 }
             }
         }
-        let cov_t = Tensor::from_vec(cover, (b * n,), &dev)?;
-        let cov_logit = out.narrow(1, 0, 1)?.squeeze(1)?;
-        let cover_loss = bce_logits(&cov_logit, &cov_t)?;
-        // Frame summary from every cell: BCE on "seen", MSE on bearing and
-        // depth where seen.
-        let mut gl = Vec::with_capacity(b * GLOBAL);
-        for i in idx.iter() {
-            gl.extend_from_slice(&labels[*i].global);
-        }
-        let slots = GLOBAL / 3;
-        let gt = Tensor::from_vec(gl, (b, 1, slots, 3), &dev)?.broadcast_as((b, n, slots, 3))?;
-        let gp = out
-            .narrow(1, OUT - GLOBAL, GLOBAL)?
-            .reshape((b, n, slots, 3))?;
-        let seen_t = gt.narrow(3, 0, 1)?.contiguous()?;
-        let seen_loss = bce_logits(&gp.narrow(3, 0, 1)?.contiguous()?, &seen_t)?;
-        let diff = (gp.narrow(3, 1, 2)? - gt.narrow(3, 1, 2)?)?.broadcast_mul(&seen_t)?;
-        let where_loss =
-            (diff.sqr()?.sum_all()? / (seen_t.sum_all()?.to_scalar::<f32>()? as f64 * 2.0 + 1.0))?;
-        let global_loss = (seen_loss + where_loss)?;
-        let mut loss = (cover_loss.clone() + &global_loss)?;
-        let (mut colour_v, mut acc) = (0f32, 0f32);
-        if !rows.is_empty() {
-            let m = rows.len();
-            let sel = out.index_select(&Tensor::from_vec(rows, (m,), &dev)?, 0)?;
-            let ce = |logits: &Tensor, tgt: Vec<u32>| -> Result<(Tensor, Vec<u32>)> {
-                let pred = logits.argmax(D::Minus1)?.to_vec1::<u32>()?;
-                let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-                let t = Tensor::from_vec(tgt, (m, 1), &dev)?;
-                Ok((logp.gather(&t, 1)?.neg()?.mean_all()?, pred))
+        let tgt = Tensor::from_vec(tgt, (b, n, c), &dev)?;
+        let sq = (&fine - &tgt)?.sqr()?;
+        // Label channels weigh as much as the (many) zero channels together.
+        let label_loss = sq.narrow(2, 0, TARGET_DIMS)?.mean_all()?;
+        let rest_loss = if c > TARGET_DIMS {
+            sq.narrow(2, TARGET_DIMS, c - TARGET_DIMS)?.mean_all()?
+        } else {
+            Tensor::zeros((), DType::F32, &dev)?
+        };
+        let cover_loss = sq.narrow(2, T_COVER, 1)?.mean_all()?;
+        let colour_loss = sq.narrow(2, T_SHIRT, 2 * K)?.mean_all()?;
+        let frame_loss = sq.narrow(2, T_GLOBAL, GLOBAL)?.mean_all()?;
+        let loss = ((&label_loss * 4.0)? + &rest_loss)?;
+        let mut acc = 0f32;
+        if !cells.is_empty() {
+            let flat: Vec<f32> = fine
+                .narrow(2, T_SHIRT, 2 * K)?
+                .contiguous()?
+                .flatten_all()?
+                .to_vec1()?;
+            let argmax = |v: &[f32]| {
+                v.iter()
+                    .enumerate()
+                    .max_by(|a, b| a.1.total_cmp(b.1))
+                    .map_or(0, |(k, _)| k)
             };
-            let (ls, ps) = ce(&sel.narrow(1, 1, K)?, shirt.clone())?;
-            let (lp, pp) = ce(&sel.narrow(1, 1 + K, K)?, pants.clone())?;
-            let lm = bce_logits(
-                &sel.narrow(1, 1 + 2 * K, 1)?.squeeze(1)?,
-                &Tensor::from_vec(man, (m,), &dev)?,
-            )?;
-            let d = sel.narrow(1, 2 + 2 * K, 1)?.squeeze(1)?;
-            let ld = (d - Tensor::from_vec(depth, (m,), &dev)?)?
-                .sqr()?
-                .mean_all()?;
-            let xy = sel.narrow(1, 3 + 2 * K, 2)?;
-            let lxy = (xy - Tensor::from_vec(cell_xy, (m, 2), &dev)?)?
-                .sqr()?
-                .mean_all()?;
-            let colour = (&ls + &lp)?;
-            colour_v = colour.to_scalar::<f32>()?;
-            acc = (0..m)
-                .filter(|k| ps[*k] == shirt[*k] && pp[*k] == pants[*k])
+            acc = cells
+                .iter()
+                .filter(|(r, s, p)| {
+                    let v = &flat[r * 2 * K..(r + 1) * 2 * K];
+                    argmax(&v[..K]) == *s && argmax(&v[K..]) == *p
+                })
                 .count() as f32
-                / m as f32;
-            loss = (loss + colour + lm + ld + lxy)?;
+                / cells.len() as f32;
         }
         opt.backward_step(&loss)?;
         let row = PretrainRow {
             step,
             loss: loss.to_scalar::<f32>()?,
             cover: cover_loss.to_scalar::<f32>()?,
-            colour: colour_v,
+            colour: colour_loss.to_scalar::<f32>()?,
             colour_acc: acc,
-            global: global_loss.to_scalar::<f32>()?,
+            frame: frame_loss.to_scalar::<f32>()?,
+            rest: rest_loss.to_scalar::<f32>()?,
             secs: t0.elapsed().as_secs_f64(),
         };
         if !row.loss.is_finite() {
@@ -360,17 +393,63 @@ pub fn pretrain_tower(
     Ok(log)
 }
 
-/// Mean binary cross-entropy with soft targets, from logits.
-fn bce_logits(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
-    let relu = logits.relu()?;
-    let log1p = ((logits.abs()?.neg()?.exp()? + 1.0)?).log()?;
-    Ok(((relu + log1p)? - (logits * target)?)?.mean_all()?)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::config::TrackVlaConfig;
+
+    #[test]
+    fn targets_are_zero_off_people_and_carry_the_frame_summary_everywhere() {
+        let cfg = TrackVlaConfig::preset("tiny").expect("tiny preset").vision;
+        let (w, h) = (224usize, 224usize);
+        // Person 1 fills the left quarter's lower half: cells (4..8, 0..2).
+        let mut ids = vec![0u8; w * h];
+        for y in 112..224 {
+            for x in 0..56 {
+                ids[y * w + x] = 1;
+            }
+        }
+        let p = PersonLabel {
+            shirt: 3,
+            pants: 5,
+            man: false,
+            depth: 2.0,
+        };
+        let l = frame_labels(&ids, w, h, &cfg, 8, &[p]);
+        let c = TARGET_DIMS + 4;
+        let t = cell_targets(&l, c);
+        let nearest = T_GLOBAL + 2 * K * 3;
+        // Bearing of the person's pixel columns 0..56 of 224: mean 28 → −0.75.
+        let want = [1.0, -0.75, 2f32.ln() - 1.0];
+        for j in 0..64 {
+            let row = &t[j * c..(j + 1) * c];
+            let person = j / 8 >= 4 && j % 8 < 2;
+            assert_eq!(
+                row[T_COVER] > 0.99,
+                person,
+                "cell {j} cover {}",
+                row[T_COVER]
+            );
+            assert_eq!(row[T_SHIRT + 3] > 0.99, person, "cell {j}");
+            assert_eq!(row[T_PANTS + 5] > 0.99, person, "cell {j}");
+            if !person {
+                assert!(row[..T_GLOBAL].iter().all(|v| *v == 0.0), "cell {j}");
+            }
+            for (k, v) in want.iter().enumerate() {
+                assert!(
+                    (row[nearest + k] - v).abs() < 0.02,
+                    "cell {j}: {:?}",
+                    &row[nearest..nearest + 3]
+                );
+            }
+            // The shirt slot sees the same person; an unworn colour is all zero.
+            assert!((row[T_GLOBAL + 3 * 3 + 1] + 0.75).abs() < 0.02);
+            assert!(row[T_GLOBAL..T_GLOBAL + 3].iter().all(|v| *v == 0.0));
+            assert!(row[TARGET_DIMS..].iter().all(|v| *v == 0.0));
+        }
+        // Too narrow a tower gets no targets rather than a panic.
+        assert!(cell_targets(&l, TARGET_DIMS - 1).iter().all(|v| *v == 0.0));
+    }
 
     #[test]
     fn labels_follow_the_preprocessor_crop() {
@@ -422,32 +501,77 @@ pub fn mean_token_bearing_r2(
     train: (&crate::train::FrameBank, &[FrameLabels]),
     held_out: (&crate::train::FrameBank, &[FrameLabels]),
 ) -> Result<f64> {
+    let means = |bank: &crate::train::FrameBank| -> Result<Vec<Vec<f32>>> {
+        bank.fine
+            .iter()
+            .map(|f| Ok(f.to_dtype(DType::F32)?.mean(0)?.to_vec1()?))
+            .collect()
+    };
+    bearing_r2(
+        (&means(train.0)?, train.1),
+        (&means(held_out.0)?, held_out.1),
+    )
+}
+
+/// [`mean_token_bearing_r2`] of a perfect tower: the mean of the
+/// [`cell_targets`] of width `c`. The ceiling the trained tower is judged by.
+pub fn target_bearing_r2(train: &[FrameLabels], held_out: &[FrameLabels], c: usize) -> Result<f64> {
+    let means = |labels: &[FrameLabels]| -> Vec<Vec<f32>> {
+        labels
+            .iter()
+            .map(|l| {
+                let t = cell_targets(l, c);
+                let n = l.cover.len().max(1);
+                (0..c)
+                    .map(|k| (0..n).map(|j| t[j * c + k]).sum::<f32>() / n as f32)
+                    .collect()
+            })
+            .collect()
+    };
+    bearing_r2((&means(train), train), (&means(held_out), held_out))
+}
+
+/// Ridge regression from per-frame feature vectors to the nearest person's
+/// bearing (frames where someone is seen): fitted on `train`, R² on `held_out`.
+fn bearing_r2(
+    train: (&[Vec<f32>], &[FrameLabels]),
+    held_out: (&[Vec<f32>], &[FrameLabels]),
+) -> Result<f64> {
     let slot = 2 * NamedColor::ALL.len() * 3;
-    let rows = |bank: &crate::train::FrameBank,
-                labels: &[FrameLabels]|
-     -> Result<(Vec<Vec<f64>>, Vec<f64>)> {
+    let rows = |feats: &[Vec<f32>], labels: &[FrameLabels]| -> (Vec<Vec<f64>>, Vec<f64>) {
         let (mut xs, mut ys) = (Vec::new(), Vec::new());
-        for (f, l) in bank.fine.iter().zip(labels) {
+        for (m, l) in feats.iter().zip(labels) {
             if l.global.get(slot).copied().unwrap_or(0.0) < 0.5 {
                 continue;
             }
-            let m: Vec<f32> = f.to_dtype(DType::F32)?.mean(0)?.to_vec1()?;
-            let mut x: Vec<f64> = m.into_iter().map(f64::from).collect();
+            let mut x: Vec<f64> = m.iter().copied().map(f64::from).collect();
             x.push(1.0);
             xs.push(x);
             ys.push(l.global[slot + 1] as f64);
         }
-        Ok((xs, ys))
+        (xs, ys)
     };
-    let (xt, yt) = rows(train.0, train.1)?;
-    let (xv, yv) = rows(held_out.0, held_out.1)?;
+    let (xt, yt) = rows(train.0, train.1);
+    let (xv, yv) = rows(held_out.0, held_out.1);
+    ridge_r2((&xt, &yt), (&xv, &yv), 1e-3)
+}
+
+/// Ridge regression (penalty `penalty` per sample) fitted on `train`, R² on
+/// `held_out`; rows should end with a constant 1 for the intercept. 0 when
+/// either set is empty.
+pub fn ridge_r2(
+    train: (&[Vec<f64>], &[f64]),
+    held_out: (&[Vec<f64>], &[f64]),
+    penalty: f64,
+) -> Result<f64> {
+    let ((xt, yt), (xv, yv)) = (train, held_out);
     if xt.is_empty() || xv.is_empty() {
         return Ok(0.0);
     }
     let d = xt[0].len();
     let mut a = nalgebra::DMatrix::<f64>::zeros(d, d);
     let mut b = nalgebra::DVector::<f64>::zeros(d);
-    for (x, y) in xt.iter().zip(&yt) {
+    for (x, y) in xt.iter().zip(yt) {
         for i in 0..d {
             b[i] += x[i] * y;
             for j in 0..d {
@@ -456,7 +580,7 @@ pub fn mean_token_bearing_r2(
         }
     }
     for i in 0..d {
-        a[(i, i)] += 1e-3 * xt.len() as f64;
+        a[(i, i)] += penalty * xt.len() as f64;
     }
     let w = a
         .lu()
@@ -464,7 +588,7 @@ pub fn mean_token_bearing_r2(
         .ok_or_else(|| Error::Invalid("singular ridge system".into()))?;
     let mean = yv.iter().sum::<f64>() / yv.len() as f64;
     let (mut ss_res, mut ss_tot) = (0.0, 0.0);
-    for (x, y) in xv.iter().zip(&yv) {
+    for (x, y) in xv.iter().zip(yv) {
         let p: f64 = x.iter().zip(w.iter()).map(|(a, b)| a * b).sum();
         ss_res += (y - p).powi(2);
         ss_tot += (y - mean).powi(2);
