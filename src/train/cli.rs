@@ -105,8 +105,16 @@ fn oracle_tokens(
     coarse: usize,
     dev: &candle_core::Device,
 ) -> anyhow::Result<()> {
+    if labels.len() != bank.len() || c < crate::train::pretrain::TARGET_DIMS {
+        anyhow::bail!(
+            "oracle tokens need one label set per frame ({} for {}) and a tower of at least {} channels ({c})",
+            labels.len(),
+            bank.len(),
+            crate::train::pretrain::TARGET_DIMS
+        );
+    }
     let k = fine / coarse.max(1);
-    for (i, l) in labels.iter().enumerate().take(bank.len()) {
+    for (i, l) in labels.iter().enumerate() {
         let t = cell_targets(l, c);
         let f = candle_core::Tensor::from_vec(t, (coarse, k, coarse, k, c), dev)?;
         bank.coarse[i] = f.mean(3)?.mean(1)?.reshape((coarse * coarse, c))?;
@@ -390,11 +398,10 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         }
     };
     if a.val_every > 0 {
-        log_val(
-            0,
-            &validate(&model, &val_bank, &val.track, 16)?,
-            &mut val_log,
-        );
+        match validate(&model, &val_bank, &val.track, 16) {
+            Ok(v) => log_val(0, &v, &mut val_log),
+            Err(e) => tracing::warn!("validation failed: {e}"),
+        }
     }
     let bar = progress(a.steps, "train", "steps");
     let deadline = t_start + Duration::from_secs_f64(a.minutes * 60.0);
@@ -434,13 +441,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         v.samples, v.anchor_acc, v.final_err_m, v.const_final_err_m, v.side_acc
     );
     let vqa = crate::train::vqa_accuracy(&model, &val_bank, &val.vqa)?;
-    eprintln!(
-        "held-out VQA: {} questions, accuracy {:.3}",
-        vqa.questions, vqa.accuracy
-    );
-    for (q, n, acc) in &vqa.per_question {
-        eprintln!("  {acc:.3} ({n:3}) {q}");
-    }
+    eprintln!("held-out VQA: {vqa}");
     let pre_last = pre_rows.len().saturating_sub(50);
     let pre_tail = &pre_rows[pre_last..];
     let tail_mean = |f: fn(&crate::train::pretrain::PretrainRow) -> f32| {
@@ -514,10 +515,7 @@ pub fn vqa_eval_main(a: VqaEvalArgs) -> anyhow::Result<()> {
     if a.json {
         println!("{}", serde_json::to_string(&acc)?);
     } else {
-        println!("{} questions, accuracy {:.3}", acc.questions, acc.accuracy);
-        for (q, n, k) in &acc.per_question {
-            println!("  {k:.3} ({n:4}) {q}");
-        }
+        println!("{acc}");
     }
     Ok(())
 }

@@ -46,6 +46,20 @@ impl FrameBank {
         Ok((first..self.coarse.len()).collect())
     }
 
+    /// Frame `i`'s tokens as the model's inference calls take them.
+    pub fn tokens(&self, i: usize) -> Result<crate::model::FrameTokens> {
+        match (self.coarse.get(i), self.fine.get(i)) {
+            (Some(c), Some(f)) => Ok(crate::model::FrameTokens {
+                coarse: c.clone(),
+                fine: f.clone(),
+            }),
+            _ => Err(Error::Invalid(format!(
+                "frame {i} is not in the bank ({} frames)",
+                self.len()
+            ))),
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.coarse.len()
     }
@@ -76,8 +90,9 @@ pub struct VqaItem {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct TrainOptions {
     pub steps: usize,
-    /// Tracking samples per step; as many VQA samples are added (1:1).
+    /// Tracking samples per step.
     pub batch_track: usize,
+    /// VQA samples per step (the recipe: as many as `batch_track`).
     pub batch_vqa: usize,
     pub lr: f64,
     pub min_lr_ratio: f64,
@@ -435,8 +450,9 @@ pub struct Validation {
     /// side as the expert's (expert |y| > 0.3 m only).
     pub side_acc: f64,
     /// How much of the expert's lateral offset (last waypoint y) is linearly
-    /// in the condition (the LLM's last hidden state): ridge R², fitted on
-    /// the first half of the samples, scored on the second (other episodes).
+    /// in the condition (the LLM's last hidden state): ridge R² over two folds
+    /// of alternating blocks of 20 samples (≈ 10 s of an episode each; the
+    /// same episodes appear in both folds). 0 with fewer than 10 per fold.
     /// Tells a condition without the target's position (the LLM's fault)
     /// from a head that does not use it.
     pub cond_r2_lateral: f64,
@@ -458,11 +474,8 @@ pub fn validate(
         .map(|a| a.into_iter().map(|w| [w[0], w[1], w[2]]).collect())
         .collect();
     let frames: Vec<crate::model::FrameTokens> = (0..bank.len())
-        .map(|i| crate::model::FrameTokens {
-            coarse: bank.coarse[i].clone(),
-            fine: bank.fine[i].clone(),
-        })
-        .collect();
+        .map(|i| bank.tokens(i))
+        .collect::<Result<_>>()?;
     let n = items.len();
     if n == 0 {
         return Ok(Validation::default());
@@ -523,6 +536,23 @@ pub fn validate(
             }
         }
     }
+    // Alternate blocks of 20 consecutive samples (≈ 10 s of an episode).
+    let fold = |k: usize| -> (Vec<Vec<f64>>, Vec<f64>) {
+        (0..n)
+            .filter(|i| (i / 20) % 2 == k)
+            .map(|i| (conds[i].clone(), lateral[i]))
+            .unzip()
+    };
+    let ((mut xa, ya), (mut xb, yb)) = (fold(0), fold(1));
+    let cond_r2_lateral = if xa.len().min(xb.len()) < 10 {
+        0.0
+    } else {
+        // Features standardised on the fitting fold, so the penalty (strong:
+        // a few hundred samples of a 128+-wide state) does not erase
+        // informative directions of small variance.
+        standardise(&mut xa, &mut xb);
+        crate::train::pretrain::ridge_r2((&xa, &ya), (&xb, &yb), 0.1)?
+    };
     Ok(Validation {
         samples: n,
         anchor_acc: hit as f64 / n as f64,
@@ -530,21 +560,7 @@ pub fn validate(
         const_final_err_m: cerr / n as f64,
         positive_final_err_m: perr / n as f64,
         side_acc: side as f64 / sided.max(1) as f64,
-        cond_r2_lateral: {
-            // Alternate blocks of 20 consecutive samples (≈ 10 s of an episode).
-            let fold = |k: usize| -> (Vec<Vec<f64>>, Vec<f64>) {
-                (0..n)
-                    .filter(|i| (i / 20) % 2 == k)
-                    .map(|i| (conds[i].clone(), lateral[i]))
-                    .unzip()
-            };
-            let ((mut xa, ya), (mut xb, yb)) = (fold(0), fold(1));
-            // Features standardised on the fitting fold, so the penalty (strong:
-            // a few hundred samples of a 128+-wide state) does not erase
-            // informative directions of small variance.
-            standardise(&mut xa, &mut xb);
-            crate::train::pretrain::ridge_r2((&xa, &ya), (&xb, &yb), 0.1)?
-        },
+        cond_r2_lateral,
     })
 }
 
@@ -563,13 +579,27 @@ fn standardise(fit: &mut [Vec<f64>], other: &mut [Vec<f64>]) {
 }
 
 /// Held-out recognition accuracy: exact match of the greedy answer, overall
-/// and per question (questions with numbers or colours folded into a template).
+/// and per question (colour words of a question folded into a template).
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct VqaAccuracy {
     pub questions: usize,
     pub accuracy: f64,
     /// (question template, count, accuracy), sorted by template.
     pub per_question: Vec<(String, usize, f64)>,
+}
+
+impl std::fmt::Display for VqaAccuracy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} questions, accuracy {:.3}",
+            self.questions, self.accuracy
+        )?;
+        for (q, n, acc) in &self.per_question {
+            write!(f, "\n  {acc:.3} ({n:4}) {q}")?;
+        }
+        Ok(())
+    }
 }
 
 /// Runs every item of `items` through [`TrackVla::vqa`] on the cached tokens.
@@ -584,11 +614,8 @@ pub fn vqa_accuracy(model: &TrackVla, bank: &FrameBank, items: &[VqaItem]) -> Re
         let frames: Vec<crate::model::FrameTokens> = it
             .frames
             .iter()
-            .map(|i| crate::model::FrameTokens {
-                coarse: bank.coarse[*i].clone(),
-                fine: bank.fine[*i].clone(),
-            })
-            .collect();
+            .map(|i| bank.tokens(*i))
+            .collect::<Result<_>>()?;
         let out = model.vqa(&frames, &it.question)?;
         let ok = out.answer.trim().eq_ignore_ascii_case(it.answer.trim());
         hits += ok as usize;

@@ -5,11 +5,13 @@
 //! in 64 random projections from a few ten thousand samples. So before the
 //! tower is frozen it is trained with dense supervision the renderer gives for
 //! free: every pooled fine token (the 8×8 grid the LLM sees) is regressed onto
-//! a target token ([`cell_targets`]) that is zero where no person is and, where
-//! one is, says how much of the cell they cover, where the cell is, and the
-//! person's shirt and pants colour, gender and distance. Scene appearance
-//! (walls, floors, light) is trained out of the tokens: in the first runs it
-//! dominated the mean of the tokens and the LLM never found the person.
+//! a target token ([`cell_targets`]): local channels that are zero where no
+//! person is and, where one is, say how much of the cell they cover, where the
+//! cell is, and the person's shirt and pants colour, gender and distance; and
+//! frame channels, the same in every cell, with each colour's and the nearest
+//! person's bearing and distance. Scene appearance (walls, floors, light) is
+//! trained out of the tokens: in the first runs it dominated the mean of the
+//! tokens and the LLM never found the person.
 
 use candle_core::{DType, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
@@ -24,7 +26,7 @@ use crate::sim::people::{Appearance, Gender, NamedColor};
 /// Prefix of the tower's variables in the model's variable map.
 pub const TOWER_PREFIX: &str = "model.vision_tower.";
 
-/// What the probe knows about one person seen in a frame.
+/// What the labels say about one person seen in a frame.
 #[derive(Debug, Clone, Copy)]
 pub struct PersonLabel {
     pub shirt: u8,
@@ -146,6 +148,14 @@ pub fn frame_labels(
     }
 }
 
+const K: usize = NamedColor::ALL.len();
+const T_COVER: usize = 0;
+const T_SHIRT: usize = 5;
+const T_PANTS: usize = T_SHIRT + K;
+const T_GLOBAL: usize = T_PANTS + K;
+/// Channels of the target token that carry labels.
+pub const TARGET_DIMS: usize = T_GLOBAL + GLOBAL;
+
 /// Layout of the pooled fine token the tower is trained to emit (the first
 /// [`TARGET_DIMS`] channels; every other channel is trained to zero):
 ///
@@ -161,16 +171,9 @@ pub fn frame_labels(
 /// with *perfect* local tokens tracking did not leave the constant plan in
 /// 500 steps), one present in every token is learned at once. Scene
 /// appearance is trained out of the tokens for the same reason.
-const K: usize = NamedColor::ALL.len();
-const T_COVER: usize = 0;
-const T_SHIRT: usize = 5;
-const T_PANTS: usize = T_SHIRT + K;
-const T_GLOBAL: usize = T_PANTS + K;
-/// Channels of the target token that carry labels.
-pub const TARGET_DIMS: usize = T_GLOBAL + GLOBAL;
-
-/// The pooled-token targets `(n, c)` of one frame's `n` fine cells, row-major
-/// over the `g × g` grid (all zero if `c` < [`TARGET_DIMS`]).
+///
+/// Returns the targets `(n, c)` of one frame's `n` fine cells, row-major over
+/// the `g × g` grid (all zero if `c` < [`TARGET_DIMS`]).
 pub fn cell_targets(l: &FrameLabels, c: usize) -> Vec<f32> {
     let n = l.cover.len();
     let g = (n as f64).sqrt().round().max(1.0) as usize;
@@ -197,7 +200,7 @@ pub fn cell_targets(l: &FrameLabels, c: usize) -> Vec<f32> {
         row[T_COVER] = cov;
         row[1] = cov * cx;
         row[2] = cov * cy;
-        if let Some(p) = l.who[j] {
+        if let Some(p) = l.who.get(j).copied().flatten() {
             row[3] = cov * (p.depth.max(0.2).ln() - 1.0);
             row[4] = if p.man { cov } else { 0.0 };
             row[T_SHIRT + p.shirt as usize % K] = cov;
@@ -338,7 +341,8 @@ pub fn pretrain_tower(
         }
         let tgt = Tensor::from_vec(tgt, (b, n, c), &dev)?;
         let sq = (&fine - &tgt)?.sqr()?;
-        // Label channels weigh as much as the (many) zero channels together.
+        // Label channels ×4: the mean over all of them would otherwise let the
+        // frame channels' easy zeros (unseen colours) hide the person channels.
         let label_loss = sq.narrow(2, 0, TARGET_DIMS)?.mean_all()?;
         let rest_loss = if c > TARGET_DIMS {
             sq.narrow(2, TARGET_DIMS, c - TARGET_DIMS)?.mean_all()?
@@ -521,9 +525,9 @@ pub fn target_bearing_r2(train: &[FrameLabels], held_out: &[FrameLabels], c: usi
             .iter()
             .map(|l| {
                 let t = cell_targets(l, c);
-                let n = l.cover.len().max(1);
+                let n = l.cover.len();
                 (0..c)
-                    .map(|k| (0..n).map(|j| t[j * c + k]).sum::<f32>() / n as f32)
+                    .map(|k| (0..n).map(|j| t[j * c + k]).sum::<f32>() / n.max(1) as f32)
                     .collect()
             })
             .collect()
@@ -597,7 +601,7 @@ pub fn ridge_r2(
 }
 
 #[cfg(test)]
-mod probe_tests {
+mod bearing_tests {
     use super::*;
 
     fn frames(n: usize, signal: bool) -> (crate::train::FrameBank, Vec<FrameLabels>) {
