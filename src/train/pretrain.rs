@@ -402,24 +402,34 @@ mod tests {
     use super::*;
     use crate::config::TrackVlaConfig;
 
-    #[test]
-    fn targets_are_zero_off_people_and_carry_the_frame_summary_everywhere() {
+    /// Labels of a `w`×`h` frame where one person (shirt 3, pants 5, 2 m away)
+    /// covers the pixel rectangle `ys` × `xs`.
+    fn one_person(
+        (w, h): (usize, usize),
+        ys: std::ops::Range<usize>,
+        xs: std::ops::Range<usize>,
+        man: bool,
+    ) -> FrameLabels {
         let cfg = TrackVlaConfig::preset("tiny").expect("tiny preset").vision;
-        let (w, h) = (224usize, 224usize);
-        // Person 1 fills the left quarter's lower half: cells (4..8, 0..2).
         let mut ids = vec![0u8; w * h];
-        for y in 112..224 {
-            for x in 0..56 {
+        for y in ys {
+            for x in xs.clone() {
                 ids[y * w + x] = 1;
             }
         }
         let p = PersonLabel {
             shirt: 3,
             pants: 5,
-            man: false,
+            man,
             depth: 2.0,
         };
-        let l = frame_labels(&ids, w, h, &cfg, 8, &[p]);
+        frame_labels(&ids, w, h, &cfg, 8, &[p])
+    }
+
+    #[test]
+    fn targets_are_zero_off_people_and_carry_the_frame_summary_everywhere() {
+        // Person 1 fills the left quarter's lower half: cells (4..8, 0..2).
+        let l = one_person((224, 224), 112..224, 0..56, false);
         let c = TARGET_DIMS + 4;
         let t = cell_targets(&l, c);
         let nearest = T_GLOBAL + 2 * K * 3;
@@ -457,22 +467,8 @@ mod tests {
 
     #[test]
     fn labels_follow_the_preprocessor_crop() {
-        let cfg = TrackVlaConfig::preset("tiny").expect("tiny preset").vision;
-        let (w, h) = (640usize, 480usize);
         // Person 1 fills original columns 320..400 of the lower half.
-        let mut ids = vec![0u8; w * h];
-        for y in 240..480 {
-            for x in 320..400 {
-                ids[y * w + x] = 1;
-            }
-        }
-        let p = PersonLabel {
-            shirt: 3,
-            pants: 5,
-            man: true,
-            depth: 2.0,
-        };
-        let l = frame_labels(&ids, w, h, &cfg, 8, &[p]);
+        let l = one_person((640, 480), 240..480, 320..400, true);
         assert_eq!(l.cover.len(), 64);
         // The 298×224 resize keeps columns from 37: x 320..400 → crop 112..149.
         for r in 0..8 {
