@@ -145,16 +145,17 @@ pub struct BatchLoss {
     pub text: f32,
 }
 
+/// Planar (x, y) distance of two waypoints, metres.
+fn xy_dist(p: &[f32], q: &[f32; 3]) -> f32 {
+    ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()
+}
+
 /// Index of the anchor nearest to a trajectory: mean L2 distance of the (x, y) waypoints.
 pub fn nearest_anchor(anchors: &[Vec<[f32; 3]>], traj: &[[f32; 3]]) -> usize {
     let mut best = (0, f32::INFINITY);
     for (i, a) in anchors.iter().enumerate() {
-        let d: f32 = a
-            .iter()
-            .zip(traj)
-            .map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt())
-            .sum::<f32>()
-            / traj.len().max(1) as f32;
+        let d: f32 =
+            a.iter().zip(traj).map(|(p, q)| xy_dist(p, q)).sum::<f32>() / traj.len().max(1) as f32;
         if d < best.1 {
             best = (i, d);
         }
@@ -523,10 +524,10 @@ pub fn validate(
             let trajs = out.trajectories.to_dtype(DType::F32)?.to_vec3::<f32>()?;
             if let Some(w) = trajs.get(pos).and_then(|t| t.last()) {
                 let g = last(&it.waypoints);
-                perr += (((w[0] - g[0]).powi(2) + (w[1] - g[1]).powi(2)) as f64).sqrt();
+                perr += xy_dist(w, &g) as f64;
             }
             let (p, g) = (last(&out.best), last(&it.waypoints));
-            err += (((p[0] - g[0]).powi(2) + (p[1] - g[1]).powi(2)) as f64).sqrt();
+            err += xy_dist(&p, &g) as f64;
             cerr += ((mean[0] - g[0] as f64).powi(2) + (mean[1] - g[1] as f64).powi(2)).sqrt();
             if g[1].abs() > 0.3 {
                 sided += 1;

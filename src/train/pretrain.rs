@@ -61,6 +61,10 @@ pub struct FrameLabels {
     pub global: Vec<f32>,
 }
 
+/// Offset in [`FrameLabels::global`] of the nearest person's (seen, bearing,
+/// ln depth), after the per-shirt and per-pants slots.
+pub const NEAREST: usize = 2 * NamedColor::ALL.len() * 3;
+
 /// Length of [`FrameLabels::global`]: (10 shirt + 10 pants + nearest) × 3.
 pub const GLOBAL: usize = (2 * NamedColor::ALL.len() + 1) * 3;
 
@@ -432,7 +436,7 @@ mod tests {
         let l = one_person((224, 224), 112..224, 0..56, false);
         let c = TARGET_DIMS + 4;
         let t = cell_targets(&l, c);
-        let nearest = T_GLOBAL + 2 * K * 3;
+        let nearest = T_GLOBAL + NEAREST;
         // Bearing of the person's pixel columns 0..56 of 224: mean 28 → −0.75.
         let want = [1.0, -0.75, 2f32.ln() - 1.0];
         for j in 0..64 {
@@ -537,7 +541,7 @@ fn bearing_r2(
     train: (&[Vec<f32>], &[FrameLabels]),
     held_out: (&[Vec<f32>], &[FrameLabels]),
 ) -> Result<f64> {
-    let slot = 2 * NamedColor::ALL.len() * 3;
+    let slot = NEAREST;
     let rows = |feats: &[Vec<f32>], labels: &[FrameLabels]| -> (Vec<Vec<f64>>, Vec<f64>) {
         let (mut xs, mut ys) = (Vec::new(), Vec::new());
         for (m, l) in feats.iter().zip(labels) {
@@ -603,7 +607,7 @@ mod bearing_tests {
     fn frames(n: usize, signal: bool) -> (crate::train::FrameBank, Vec<FrameLabels>) {
         let mut bank = crate::train::FrameBank::default();
         let mut labels = Vec::new();
-        let slot = 2 * NamedColor::ALL.len() * 3;
+        let slot = NEAREST;
         for i in 0..n {
             let bearing = ((i * 37) % 101) as f32 / 50.0 - 1.0;
             let noise = ((i * 53) % 17) as f32 / 17.0;
