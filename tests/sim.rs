@@ -202,6 +202,21 @@ fn expert_succeeds_on_every_task() {
     }
 }
 
+/// The camera-limited teacher (last sighting, velocity from sightings)
+/// still tracks, but below the privileged expert: losing sight costs it.
+#[test]
+fn camera_expert_tracks_below_the_privileged_one() {
+    let cam = run(Task::Stt, 12, 300, &|| {
+        Box::new(ExpertPolicy(trackvla::sim::expert::Expert::camera()))
+    });
+    let full = run(Task::Stt, 12, 300, &|| Box::new(ExpertPolicy::default()));
+    let sc = Summary::of(&cam.iter().map(|r| r.metrics).collect::<Vec<_>>());
+    let sf = Summary::of(&full.iter().map(|r| r.metrics).collect::<Vec<_>>());
+    eprintln!("camera expert {sc:?}, expert {sf:?}");
+    assert!(sc.sr >= 0.3 && sc.tr > 0.6, "camera expert {sc:?}");
+    assert!(sc.tr < sf.tr, "camera {sc:?} vs privileged {sf:?}");
+}
+
 #[test]
 fn eval_does_not_depend_on_jobs() {
     let cfg = SimConfig {

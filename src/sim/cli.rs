@@ -29,6 +29,10 @@ pub enum PolicyKind {
     Model,
     /// The privileged expert.
     Expert,
+    /// The expert limited to what the camera saw (last sighting of the
+    /// target, velocity from sightings): the ceiling of a teacher whose
+    /// labels a frame-reading student could predict.
+    ExpertCamera,
     /// Colour detector + visual servoing, from pixels only.
     Baseline,
     /// Never moves.
@@ -153,6 +157,7 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         (PolicyKind::Model, Some(_)) => "server",
         (PolicyKind::Model, None) => "model",
         (PolicyKind::Expert, _) => "expert",
+        (PolicyKind::ExpertCamera, _) => "expert-camera",
         (PolicyKind::Baseline, _) => "baseline",
         (PolicyKind::Standstill, _) => "standstill",
     };
@@ -172,6 +177,7 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let make = move || -> Result<Box<dyn Policy>, SimError> {
         Ok(match kind {
             PolicyKind::Expert => Box::new(ExpertPolicy::default()),
+            PolicyKind::ExpertCamera => Box::new(ExpertPolicy(Expert::camera())),
             PolicyKind::Baseline => Box::new(BaselinePolicy::default()),
             PolicyKind::Standstill => Box::new(StandStill),
             PolicyKind::Model => match (&server, &model) {

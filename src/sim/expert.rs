@@ -23,10 +23,16 @@ pub struct Expert {
     pub v_cap: f32,
     /// Backward speed cap, m/s.
     pub v_back: f32,
+    /// Camera-limited: plan towards where the target was last *seen*, with
+    /// a velocity estimated from its seen positions, not its true pose: the
+    /// labels a frame-reading student can predict (a diagnostic teacher).
+    pub camera_only: bool,
     trail: Vec<[f32; 2]>,
     /// Arc length (m) at each trail point.
     arc: Vec<f32>,
     progress: usize,
+    /// (step, position) of the target's last sightings, newest last.
+    seen: Vec<(usize, [f32; 2])>,
 }
 
 impl Default for Expert {
@@ -35,19 +41,57 @@ impl Default for Expert {
             follow: FOLLOW_DIST,
             v_cap: 2.0,
             v_back: 0.5,
+            camera_only: false,
             trail: Vec::new(),
             arc: Vec::new(),
             progress: 0,
+            seen: Vec::new(),
         }
     }
 }
 
 impl Expert {
+    /// The camera-limited expert ([`Expert::camera_only`]).
+    pub fn camera() -> Self {
+        Self {
+            camera_only: true,
+            ..Self::default()
+        }
+    }
+
     /// Forgets the trail (new episode).
     pub fn reset(&mut self) {
         self.trail.clear();
         self.arc.clear();
         self.progress = 0;
+        self.seen.clear();
+    }
+
+    /// The camera-limited expert's (position, velocity) of the target: its
+    /// last sighting and the mean velocity over the sightings of the last 0.5 s.
+    fn sighted(&mut self, sim: &Sim) -> ([f32; 2], [f32; 2]) {
+        let t = sim.target();
+        if sim.faces(0) && dist([sim.robot.x, sim.robot.y], t.pos) < 8.0 {
+            self.seen.push((sim.step, t.pos));
+        }
+        let Some(&(last_step, last)) = self.seen.last() else {
+            return (t.pos, [0.0; 2]);
+        };
+        let window = (0.5 / sim.cfg.step_dt).round().max(1.0) as usize;
+        let first = self
+            .seen
+            .iter()
+            .find(|(s, _)| last_step - s <= window)
+            .copied()
+            .unwrap_or((last_step, last));
+        let span = (last_step - first.0) as f32 * sim.cfg.step_dt;
+        let stale = sim.step.saturating_sub(last_step) as f32 * sim.cfg.step_dt;
+        let vel = if span > 0.0 && stale < 0.5 {
+            [(last[0] - first.1[0]) / span, (last[1] - first.1[1]) / span]
+        } else {
+            [0.0; 2]
+        };
+        (last, vel)
     }
 
     fn push_trail(&mut self, p: [f32; 2]) {
@@ -72,24 +116,28 @@ impl Expert {
         if self.trail.is_empty() {
             self.push_trail(r);
         }
-        let t = sim.target();
-        self.push_trail(t.pos);
+        let (pos, vel) = if self.camera_only {
+            self.sighted(sim)
+        } else {
+            (sim.target().pos, sim.target().vel)
+        };
+        self.push_trail(pos);
         let world = &sim.spec.world;
         let n = sim.cfg.num_waypoints;
         let dt = sim.cfg.waypoint_dt;
-        let wps = if world.segment_clear(r, t.pos, ROBOT_RADIUS + 0.1) {
-            self.direct(world, robot, t.pos, t.vel, n, dt)
-        } else if dist(r, t.pos) < 1.5 {
+        let wps = if world.segment_clear(r, pos, ROBOT_RADIUS + 0.1) {
+            self.direct(world, robot, pos, vel, n, dt)
+        } else if dist(r, pos) < 1.5 {
             // Too close with a corner in between: give way.
-            self.back_off(world, robot, t.pos, n, dt)
-        } else if let Some(path) = world.path_with_clearance(r, t.pos, ROBOT_RADIUS + 0.03) {
-            self.along_path(world, robot, &path, t.pos, n, dt)
+            self.back_off(world, robot, pos, n, dt)
+        } else if let Some(path) = world.path_with_clearance(r, pos, ROBOT_RADIUS + 0.03) {
+            self.along_path(world, robot, &path, pos, n, dt)
         } else {
-            self.along_trail(world, robot, t.pos, n, dt)
+            self.along_trail(world, robot, pos, n, dt)
         };
         let others: Vec<([f32; 2], [f32; 2])> =
             sim.people[1..].iter().map(|p| (p.pos, p.vel)).collect();
-        avoid(world, robot, t.pos, wps, &others, dt)
+        avoid(world, robot, pos, wps, &others, dt)
     }
 
     fn direct(

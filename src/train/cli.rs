@@ -45,6 +45,9 @@ pub struct TrainArgs {
     /// Preset or config.json whose architecture is trained (vocabulary replaced).
     #[arg(long, default_value = "tiny")]
     pub config: String,
+    /// Tasks whose expert episodes are collected (comma-separated).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Task::Stt, Task::Dt, Task::At])]
+    pub tasks: Vec<Task>,
     /// Expert episodes per task (STT, DT, AT).
     #[arg(long, default_value_t = 60)]
     pub episodes: usize,
@@ -93,6 +96,15 @@ pub struct TrainArgs {
     /// on real frames.
     #[arg(long)]
     pub oracle_tokens: bool,
+    /// Diagnostic: train only the action head for N steps on the renderer's
+    /// labels of the nearest person as its condition, report the held-out
+    /// check, and stop.
+    #[arg(long, default_value_t = 0)]
+    pub head_probe: usize,
+    /// Diagnostic: label tracking samples with the camera-limited expert
+    /// (last sighting of the target) instead of the privileged one.
+    #[arg(long)]
+    pub camera_labels: bool,
 }
 
 /// Overwrites the cached tokens of every frame with its [`cell_targets`]
@@ -168,42 +180,31 @@ fn normalisation(trajs: &[Vec<[f32; 3]>]) -> ([f32; 3], [f32; 3]) {
     (off, sc)
 }
 
-/// A named loss series of the log: label, colour, accessor.
-type Series = (&'static str, [u8; 3], fn(&crate::train::LogRow) -> f32);
-
-/// Draws loss curves (log scale) as a PNG.
-fn plot_losses(rows: &[crate::train::LogRow], path: &std::path::Path) -> anyhow::Result<()> {
+/// Draws loss curves (log scale, one colour per series, each smoothed with a
+/// running mean over 1 % of the run) as a PNG.
+fn plot_series(series: &[([u8; 3], Vec<f32>)], path: &std::path::Path) -> anyhow::Result<()> {
     let (w, h) = (800u32, 400u32);
     let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
-    let series: [Series; 4] = [
-        ("total", [0, 0, 0], |r| r.loss),
-        ("mse", [200, 30, 30], |r| r.mse),
-        ("bce", [30, 30, 200], |r| r.bce),
-        ("text", [30, 150, 30], |r| r.text),
-    ];
-    let vals: Vec<f32> = rows
+    let (lmin, lmax) = series
         .iter()
-        .flat_map(|r| series.iter().map(move |s| (s.2)(r)))
-        .filter(|v| *v > 0.0 && v.is_finite())
-        .collect();
-    let (lmin, lmax) = vals
-        .iter()
+        .flat_map(|s| s.1.iter())
+        .filter(|v| **v > 0.0 && v.is_finite())
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| {
             (a.min(v.log10()), b.max(v.log10()))
         });
-    if rows.is_empty() || !lmin.is_finite() {
+    let len = series.iter().map(|s| s.1.len()).max().unwrap_or(0);
+    if len == 0 || !lmin.is_finite() {
         img.save(path)?;
         return Ok(());
     }
-    let n = rows.len().max(2) as f32;
+    let n = len.max(2) as f32;
     let span = (lmax - lmin).max(1e-3);
-    for (_, colour, f) in series {
-        // Smooth with a running mean over 1 % of the run so trends are visible.
-        let k = (rows.len() / 100).max(1);
+    for (colour, vals) in series {
+        let k = (vals.len() / 100).max(1);
         let mut prev: Option<(i64, i64)> = None;
-        for i in (0..rows.len()).step_by(k) {
-            let chunk = &rows[i..(i + k).min(rows.len())];
-            let v = chunk.iter().map(f).sum::<f32>() / chunk.len() as f32;
+        for i in (0..vals.len()).step_by(k) {
+            let chunk = &vals[i..(i + k).min(vals.len())];
+            let v = chunk.iter().sum::<f32>() / chunk.len() as f32;
             if v <= 0.0 || !v.is_finite() {
                 continue;
             }
@@ -215,7 +216,7 @@ fn plot_losses(rows: &[crate::train::LogRow], path: &std::path::Path) -> anyhow:
                     let xx = px + (x - px) * s / steps;
                     let yy = py + (y - py) * s / steps;
                     if xx >= 0 && yy >= 0 && (xx as u32) < w && (yy as u32) < h {
-                        img.put_pixel(xx as u32, yy as u32, image::Rgb(colour));
+                        img.put_pixel(xx as u32, yy as u32, image::Rgb(*colour));
                     }
                 }
             }
@@ -224,6 +225,40 @@ fn plot_losses(rows: &[crate::train::LogRow], path: &std::path::Path) -> anyhow:
     }
     img.save(path)?;
     Ok(())
+}
+
+/// `loss.png`: total (black), MSE (red), BCE (blue) and text (green) losses of the LLM phase.
+fn plot_losses(rows: &[crate::train::LogRow], path: &std::path::Path) -> anyhow::Result<()> {
+    let col = |f: fn(&crate::train::LogRow) -> f32| rows.iter().map(f).collect::<Vec<f32>>();
+    plot_series(
+        &[
+            ([0, 0, 0], col(|r| r.loss)),
+            ([200, 30, 30], col(|r| r.mse)),
+            ([30, 30, 200], col(|r| r.bce)),
+            ([30, 150, 30], col(|r| r.text)),
+        ],
+        path,
+    )
+}
+
+/// `pretrain_loss.png`: total (black), cover (red), colour (blue) and frame
+/// (green) losses of the tower pre-training.
+fn plot_pretrain(
+    rows: &[crate::train::pretrain::PretrainRow],
+    path: &std::path::Path,
+) -> anyhow::Result<()> {
+    let col = |f: fn(&crate::train::pretrain::PretrainRow) -> f32| {
+        rows.iter().map(f).collect::<Vec<f32>>()
+    };
+    plot_series(
+        &[
+            ([0, 0, 0], col(|r| r.loss)),
+            ([200, 30, 30], col(|r| r.cover)),
+            ([30, 30, 200], col(|r| r.colour)),
+            ([30, 150, 30], col(|r| r.frame)),
+        ],
+        path,
+    )
 }
 
 /// Runs the whole training recipe.
@@ -244,14 +279,15 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let collector = load_for_training(cfg.clone(), preset_tok, &opts)?;
     let grid = cfg.pooling.fine_grid;
     let copts = CollectOptions {
-        tasks: vec![Task::Stt, Task::Dt, Task::At],
+        tasks: a.tasks.clone(),
         episodes: a.episodes,
         seed: a.seed,
         max_steps: a.max_steps,
         perturb: a.perturb,
+        camera_labels: a.camera_labels,
         ..Default::default()
     };
-    let bar = progress(a.episodes * 3, "collect", "episodes");
+    let bar = progress(a.episodes * a.tasks.len(), "collect", "episodes");
     let data = collect(&cfg.vision, grid, &copts, || bar.inc(1))?;
     bar.finish();
     // Held-out episodes (another seed) for the offline check at the end.
@@ -306,6 +342,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         )?;
         bar.finish();
         pre_log.flush()?;
+        plot_pretrain(&pre_rows, &a.out.join("pretrain_loss.png"))?;
     }
 
     // Vocabulary, normalisation and anchors from the data.
@@ -354,6 +391,54 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         &val.labels,
         cfg.vision.hidden_size,
     )?;
+    for wp in [2, 9] {
+        for lags in [&[][..], &[3, 10]] {
+            let (e, c) = crate::train::label_ridge_final_err(
+                (&data.track, &data.labels),
+                (&val.track, &val.labels),
+                lags,
+                wp,
+            )?;
+            tracing::info!(
+                wp,
+                ?lags,
+                ridge_err_m = e,
+                const_err_m = c,
+                "label ridge ceiling"
+            );
+        }
+    }
+    if a.head_probe > 0 {
+        let popts = TrainOptions {
+            steps: a.head_probe,
+            batch_track: a.batch,
+            lambda: a.lambda,
+            lr: a.lr,
+            warmup_steps: (a.head_probe / 30).max(10),
+            seed: a.seed,
+            ..Default::default()
+        };
+        let (side, err, cerr) = crate::train::head_probe(
+            &model,
+            (&data.track, &data.labels),
+            (&val.track, &val.labels),
+            &popts,
+            |s, mse, bce| {
+                if s % 100 == 0 {
+                    tracing::info!(step = s, mse, bce, "head probe");
+                }
+            },
+        )?;
+        tracing::info!(
+            side,
+            err,
+            cerr,
+            "head probe on label features (side acc, error m, constant m)"
+        );
+        return Ok(());
+    }
+    let colour_acc = crate::train::pretrain::cell_colour_acc(&val_bank, &val.labels)?;
+    tracing::info!(colour_acc, "held-out cell colour accuracy of the tower");
     tracing::info!(
         r2,
         r2_fit,
@@ -454,7 +539,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             "steps_run": pre_rows.len(), "batch": a.pretrain_batch, "lr": a.pretrain_lr,
             "last50_loss": tail_mean(|r| r.loss), "last50_colour_acc": tail_mean(|r| r.colour_acc),
             "mean_token_bearing_r2": r2, "mean_token_bearing_r2_in_sample": r2_fit,
-            "target_bearing_r2": r2_ceiling,
+            "target_bearing_r2": r2_ceiling, "held_out_cell_colour_acc": colour_acc,
         },
         "seed": a.seed, "episodes_per_task": a.episodes, "max_steps": a.max_steps,
         "perturb": a.perturb, "frames": bank.len(), "val_samples": val.track.len(), "track_samples": data.track.len(),

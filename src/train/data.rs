@@ -41,6 +41,9 @@ pub struct CollectOptions {
     pub vqa_stride: usize,
     /// Episodes simulated in parallel.
     pub jobs: usize,
+    /// Label the samples with the camera-limited expert ([`Expert::camera`])
+    /// while the privileged expert still drives.
+    pub camera_labels: bool,
 }
 
 impl Default for CollectOptions {
@@ -54,6 +57,7 @@ impl Default for CollectOptions {
             track_stride: 1,
             vqa_stride: 10,
             jobs: 2,
+            camera_labels: false,
         }
     }
 }
@@ -192,6 +196,7 @@ fn episode(
     let mut sim = Sim::new(spec, cfg);
     let mut renderer = Renderer::new(cfg.camera);
     let mut expert = Expert::default();
+    let mut teacher = Expert::camera();
     let mut judge = Judge::new(cfg.max_steps);
     let mut labels = Vec::new();
     let mut centres: Vec<Option<usize>> = Vec::new();
@@ -217,7 +222,11 @@ fn episode(
             &people,
         ));
         let wps = expert.act(&sim);
-        labels.push(wps.clone());
+        if opts.camera_labels {
+            labels.push(teacher.act(&sim));
+        } else {
+            labels.push(wps.clone());
+        }
         let view = in_view(&sim);
         centres.push(central(&view, cfg.camera.width as f32));
         if step.is_multiple_of(opts.vqa_stride.max(1)) {

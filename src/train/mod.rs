@@ -170,6 +170,74 @@ fn softplus(x: &Tensor) -> Result<Tensor> {
     Ok((relu + log1p)?)
 }
 
+/// The action head's part of SPEC §1's loss for conditions `cond` `(B, D)` and
+/// the expert's plans: (MSE of the positive anchor's x̂₀ averaged over the
+/// Nw·3 values, BCE summed over the M anchors), each a mean over the batch.
+pub fn head_loss(
+    head: &crate::model::action_head::ActionHead,
+    cond: &Tensor,
+    waypoints: &[&[[f32; 3]]],
+    opts: &TrainOptions,
+    rng: &mut impl Rng,
+) -> Result<(Tensor, Tensor)> {
+    let dev = cond.device().clone();
+    let bt = waypoints.len();
+    let cfg = head.config();
+    let (m, nw) = (cfg.num_anchors, cfg.num_waypoints);
+    let anchors_t = head.anchors().detach();
+    let anchors: Vec<Vec<[f32; 3]>> = anchors_t
+        .to_dtype(DType::F32)?
+        .to_vec3::<f32>()?
+        .into_iter()
+        .map(|a| a.into_iter().map(|w| [w[0], w[1], w[2]]).collect())
+        .collect();
+    let a = head.normalise(&anchors_t)?.reshape((1, m, nw * 3))?;
+    let mut gt: Vec<f32> = Vec::with_capacity(bt * nw * 3);
+    let mut pos = Vec::with_capacity(bt);
+    let mut onehot = vec![0f32; bt * m];
+    let mut ts = Vec::with_capacity(bt);
+    let mut c0 = Vec::with_capacity(bt);
+    let mut c1 = Vec::with_capacity(bt);
+    for (b, w) in waypoints.iter().enumerate() {
+        if w.len() != nw {
+            return Err(Error::Invalid(format!(
+                "sample has {} waypoints, the head predicts {nw}",
+                w.len()
+            )));
+        }
+        gt.extend(w.iter().flatten());
+        let p = nearest_anchor(&anchors, w);
+        pos.push(p as u32);
+        onehot[b * m + p] = 1.0;
+        let t = rng.random_range(0..opts.t_max.max(1));
+        let ab = head.schedule().alpha_bar(Some(t));
+        ts.push(t);
+        c0.push(ab.sqrt() as f32);
+        c1.push((1.0 - ab).sqrt() as f32);
+    }
+    let dt = a.dtype();
+    let gt = head.normalise(&Tensor::from_vec(gt, (bt, nw, 3), &dev)?.to_dtype(dt)?)?;
+    // Plans outside the normalised range are clipped like the head's output.
+    let gt = gt.reshape((bt, nw * 3))?.clamp(-1f32, 1f32)?;
+    let eps: Vec<f32> = (0..bt * m * nw * 3)
+        .map(|_| rand_distr::StandardNormal.sample(rng))
+        .collect();
+    let eps = Tensor::from_vec(eps, (bt, m, nw * 3), &dev)?.to_dtype(dt)?;
+    let c0 = Tensor::from_vec(c0, (bt, 1, 1), &dev)?.to_dtype(dt)?;
+    let c1 = Tensor::from_vec(c1, (bt, 1, 1), &dev)?.to_dtype(dt)?;
+    let xt = (a.broadcast_mul(&c0)? + eps.broadcast_mul(&c1)?)?;
+    let (x0, scores) = head.denoise(cond, &xt, &ts)?;
+    // x̂₀ of each sample's positive anchor: (Bt, Nw·3).
+    let idx = Tensor::from_vec(pos, (bt, 1, 1), &dev)?
+        .broadcast_as((bt, 1, nw * 3))?
+        .contiguous()?;
+    let x0p = x0.gather(&idx, 1)?.squeeze(1)?;
+    let mse = (x0p - gt)?.sqr()?.mean_all()?;
+    let y = Tensor::from_vec(onehot, (bt, m), &dev)?.to_dtype(dt)?;
+    let bce = ((softplus(&scores)? - (&scores * &y)?)?.sum_all()? / bt as f64)?;
+    Ok((mse, bce))
+}
+
 /// Builds one left-padded batch, runs the LLM once, and computes
 /// L = mean_b[MSE(x̂₀ of the positive anchor, τ_gt) + λ·Σ_i BCE(ŝ_i, s_i)] + α·CE(answer)
 /// (SPEC §1: the BCE is summed over the M anchors, the MSE averaged over the Nw·3 values).
@@ -212,65 +280,13 @@ pub fn batch_loss(
     let (hv, vpads) = llm.forward_sequences(&vqa_seqs)?;
 
     // Tracking: condition = last position of each tracking sample.
-    let bt = track.len();
     let (mut track_loss, mut mse_v, mut bce_v) = (None, 0f32, 0f32);
-    if bt > 0 {
-        let cfg = head.config();
-        let (m, nw) = (cfg.num_anchors, cfg.num_waypoints);
+    if !track.is_empty() {
         let h = h.ok_or_else(|| Error::Invalid("no tracking batch".into()))?;
         let l = h.dim(1)?;
         let cond = h.narrow(1, l - 1, 1)?.squeeze(1)?;
-        let anchors_t = head.anchors().detach();
-        let anchors: Vec<Vec<[f32; 3]>> = anchors_t
-            .to_dtype(DType::F32)?
-            .to_vec3::<f32>()?
-            .into_iter()
-            .map(|a| a.into_iter().map(|w| [w[0], w[1], w[2]]).collect())
-            .collect();
-        let a = head.normalise(&anchors_t)?.reshape((1, m, nw * 3))?;
-        let mut gt: Vec<f32> = Vec::with_capacity(bt * nw * 3);
-        let mut pos = Vec::with_capacity(bt);
-        let mut onehot = vec![0f32; bt * m];
-        let mut ts = Vec::with_capacity(bt);
-        let mut c0 = Vec::with_capacity(bt);
-        let mut c1 = Vec::with_capacity(bt);
-        for (b, it) in track.iter().enumerate() {
-            if it.waypoints.len() != nw {
-                return Err(Error::Invalid(format!(
-                    "sample has {} waypoints, the head predicts {nw}",
-                    it.waypoints.len()
-                )));
-            }
-            gt.extend(it.waypoints.iter().flatten());
-            let p = nearest_anchor(&anchors, &it.waypoints);
-            pos.push(p as u32);
-            onehot[b * m + p] = 1.0;
-            let t = rng.random_range(0..opts.t_max.max(1));
-            let ab = head.schedule().alpha_bar(Some(t));
-            ts.push(t);
-            c0.push(ab.sqrt() as f32);
-            c1.push((1.0 - ab).sqrt() as f32);
-        }
-        let dt = a.dtype();
-        let gt = head.normalise(&Tensor::from_vec(gt, (bt, nw, 3), &dev)?.to_dtype(dt)?)?;
-        // Plans outside the normalised range are clipped like the head's output.
-        let gt = gt.reshape((bt, nw * 3))?.clamp(-1f32, 1f32)?;
-        let eps: Vec<f32> = (0..bt * m * nw * 3)
-            .map(|_| rand_distr::StandardNormal.sample(rng))
-            .collect();
-        let eps = Tensor::from_vec(eps, (bt, m, nw * 3), &dev)?.to_dtype(dt)?;
-        let c0 = Tensor::from_vec(c0, (bt, 1, 1), &dev)?.to_dtype(dt)?;
-        let c1 = Tensor::from_vec(c1, (bt, 1, 1), &dev)?.to_dtype(dt)?;
-        let xt = (a.broadcast_mul(&c0)? + eps.broadcast_mul(&c1)?)?;
-        let (x0, scores) = head.denoise(&cond, &xt, &ts)?;
-        // x̂₀ of each sample's positive anchor: (Bt, Nw·3).
-        let idx = Tensor::from_vec(pos, (bt, 1, 1), &dev)?
-            .broadcast_as((bt, 1, nw * 3))?
-            .contiguous()?;
-        let x0p = x0.gather(&idx, 1)?.squeeze(1)?;
-        let mse = (x0p - gt)?.sqr()?.mean_all()?;
-        let y = Tensor::from_vec(onehot, (bt, m), &dev)?.to_dtype(dt)?;
-        let bce = ((softplus(&scores)? - (&scores * &y)?)?.sum_all()? / bt as f64)?;
+        let wps: Vec<&[[f32; 3]]> = track.iter().map(|t| t.waypoints.as_slice()).collect();
+        let (mse, bce) = head_loss(head, &cond, &wps, opts, rng)?;
         mse_v = mse.to_dtype(DType::F32)?.to_scalar::<f32>()?;
         bce_v = bce.to_dtype(DType::F32)?.to_scalar::<f32>()?;
         track_loss = Some((mse + (bce * opts.lambda)?)?);
@@ -638,4 +654,232 @@ pub fn vqa_accuracy(model: &TrackVla, bank: &FrameBank, items: &[VqaItem]) -> Re
             .map(|(q, (n, k))| (q, n, k as f64 / n.max(1) as f64))
             .collect(),
     })
+}
+
+/// Diagnostic ceiling: held-out last-waypoint error (m) of ridge regressions
+/// from the renderer's labels of the nearest person (seen, bearing, ln depth
+/// now and `lags` frames back) to the plan's last (x, y), and of the best
+/// constant; tells how much of the plan a frame-reading model can predict.
+pub fn label_ridge_final_err(
+    train: (&[TrackItem], &[pretrain::FrameLabels]),
+    held_out: (&[TrackItem], &[pretrain::FrameLabels]),
+    lags: &[usize],
+    wp: usize,
+) -> Result<(f64, f64)> {
+    let feats = |it: &TrackItem, labels: &[pretrain::FrameLabels]| label_features(it, labels, lags);
+    let xt: Vec<Vec<f64>> = train.0.iter().map(|it| feats(it, train.1)).collect();
+    let xv: Vec<Vec<f64>> = held_out.0.iter().map(|it| feats(it, held_out.1)).collect();
+    let last = |it: &TrackItem| it.waypoints.get(wp).copied().unwrap_or([0.0; 3]);
+    let mut pred = vec![[0f64; 2]; xv.len()];
+    for c in 0..2 {
+        let yt: Vec<f64> = train.0.iter().map(|it| last(it)[c] as f64).collect();
+        let d = xt.first().map_or(0, |r| r.len());
+        let mut a = nalgebra::DMatrix::<f64>::zeros(d, d);
+        let mut b = nalgebra::DVector::<f64>::zeros(d);
+        for (x, y) in xt.iter().zip(&yt) {
+            for i in 0..d {
+                b[i] += x[i] * y;
+                for j in 0..d {
+                    a[(i, j)] += x[i] * x[j];
+                }
+            }
+        }
+        for i in 0..d {
+            a[(i, i)] += 1e-3 * xt.len() as f64;
+        }
+        let w = a
+            .lu()
+            .solve(&b)
+            .ok_or_else(|| Error::Invalid("singular ridge system".into()))?;
+        for (p, x) in pred.iter_mut().zip(&xv) {
+            p[c] = x.iter().zip(w.iter()).map(|(a, b)| a * b).sum();
+        }
+    }
+    let n = held_out.0.len().max(1) as f64;
+    let mean = held_out.0.iter().fold([0f64; 2], |m, it| {
+        let l = last(it);
+        [m[0] + l[0] as f64 / n, m[1] + l[1] as f64 / n]
+    });
+    let (mut err, mut cerr) = (0.0, 0.0);
+    for (p, it) in pred.iter().zip(held_out.0) {
+        let g = last(it);
+        err += ((p[0] - g[0] as f64).powi(2) + (p[1] - g[1] as f64).powi(2)).sqrt();
+        cerr += ((mean[0] - g[0] as f64).powi(2) + (mean[1] - g[1] as f64).powi(2)).sqrt();
+    }
+    Ok((err / n, cerr / n))
+}
+
+/// The renderer's labels of the nearest person (seen, bearing, ln depth and
+/// their squares and products) in the current frame and `lags` frames back,
+/// then a constant 1: what a perfect frame reader knows about the target.
+pub fn label_features(
+    it: &TrackItem,
+    labels: &[pretrain::FrameLabels],
+    lags: &[usize],
+) -> Vec<f64> {
+    let mut f = Vec::new();
+    let mut push = |i: usize| {
+        let g = labels
+            .get(i)
+            .and_then(|l| l.global.get(pretrain::NEAREST..pretrain::NEAREST + 3));
+        let (s, b, d) = g.map_or((0.0, 0.0, 0.0), |g| (g[0] as f64, g[1] as f64, g[2] as f64));
+        f.extend([s, b, d, b * b, b * d, d * d]);
+    };
+    push(it.current);
+    for &k in lags {
+        let j = it.history.len().saturating_sub(1 + k);
+        push(it.history.get(j).copied().unwrap_or(it.current));
+    }
+    f.push(1.0);
+    f
+}
+
+/// Diagnostic: trains only the action head (fresh optimiser, SPEC §1 loss)
+/// on conditions made of [`label_features`] (zero-padded to the LLM width)
+/// instead of the LLM's hidden state, then returns the held-out
+/// (side accuracy, last-waypoint error m, best-constant error m). Tells
+/// whether the head can learn to steer from a perfect, tiny condition.
+pub fn head_probe(
+    model: &TrackVla,
+    train: (&[TrackItem], &[pretrain::FrameLabels]),
+    held_out: (&[TrackItem], &[pretrain::FrameLabels]),
+    opts: &TrainOptions,
+    mut on_step: impl FnMut(usize, f32, f32),
+) -> Result<(f64, f64, f64)> {
+    let head = model.action_head().ok_or(Error::NoActionHead)?;
+    let d = model.config.llm.hidden_size;
+    let dev = model.device().clone();
+    let lags = [3usize, 10];
+    let cond_of = |items: &[&TrackItem], labels: &[pretrain::FrameLabels]| -> Result<Tensor> {
+        let mut v = vec![0f32; items.len() * d];
+        for (b, it) in items.iter().enumerate() {
+            for (k, x) in label_features(it, labels, &lags)
+                .into_iter()
+                .enumerate()
+                .take(d)
+            {
+                v[b * d + k] = x as f32;
+            }
+        }
+        Ok(Tensor::from_vec(v, (items.len(), d), &dev)?)
+    };
+    let vars: Vec<Var> = vars_where(model, |k| {
+        k.contains("action_head.") && !k.ends_with("action_head.anchors")
+    })?
+    .into_iter()
+    .map(|(_, v)| v)
+    .collect();
+    let mut opt = AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr: opts.lr,
+            weight_decay: opts.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
+    for step in 0..opts.steps {
+        opt.set_learning_rate(lr_at(opts, step));
+        let tb: Vec<&TrackItem> = (0..opts.batch_track.min(train.0.len()))
+            .map(|_| &train.0[rng.random_range(0..train.0.len())])
+            .collect();
+        let cond = cond_of(&tb, train.1)?;
+        let wps: Vec<&[[f32; 3]]> = tb.iter().map(|t| t.waypoints.as_slice()).collect();
+        let (mse, bce) = head_loss(head, &cond, &wps, opts, &mut rng)?;
+        let total = (&mse + (&bce * opts.lambda)?)?;
+        opt.backward_step(&total)?;
+        on_step(
+            step,
+            mse.to_dtype(DType::F32)?.to_scalar::<f32>()?,
+            bce.to_dtype(DType::F32)?.to_scalar::<f32>()?,
+        );
+    }
+    let items: Vec<&TrackItem> = held_out.0.iter().collect();
+    let n = items.len().max(1) as f64;
+    let last = |w: &[[f32; 3]]| w.last().copied().unwrap_or([0.0; 3]);
+    let mean = items.iter().fold([0f64; 2], |m, it| {
+        let l = last(&it.waypoints);
+        [m[0] + l[0] as f64 / n, m[1] + l[1] as f64 / n]
+    });
+    let (mut err, mut cerr, mut side, mut sided) = (0f64, 0f64, 0usize, 0usize);
+    let cfg = head.config();
+    for chunk in items.chunks(32) {
+        let cond = cond_of(chunk, held_out.1)?;
+        let noise = Tensor::zeros(
+            (chunk.len(), cfg.num_anchors, cfg.num_waypoints, 3),
+            cond.dtype(),
+            &dev,
+        )?;
+        let out = head.sample(&cond, &noise)?;
+        for (b, it) in chunk.iter().enumerate() {
+            let best = out.best[b];
+            let g = last(&it.waypoints);
+            let traj_b = out
+                .trajectories
+                .get(b)?
+                .get(best)?
+                .to_dtype(DType::F32)?
+                .to_vec2::<f32>()?;
+            let pl = traj_b.last().cloned().unwrap_or_else(|| vec![0.0; 3]);
+            err += ((pl[0] - g[0]) as f64).hypot((pl[1] - g[1]) as f64);
+            cerr += (mean[0] - g[0] as f64).hypot(mean[1] - g[1] as f64);
+            if g[1].abs() > 0.3 {
+                sided += 1;
+                if pl[1].signum() == g[1].signum() {
+                    side += 1;
+                }
+            }
+        }
+    }
+    Ok((side as f64 / sided.max(1) as f64, err / n, cerr / n))
+}
+
+#[cfg(test)]
+mod ceiling_tests {
+    use super::*;
+
+    /// Items whose last waypoint is a function of the nearest person's
+    /// bearing and depth (or not), and their labels.
+    fn items(n: usize, signal: bool) -> (Vec<TrackItem>, Vec<pretrain::FrameLabels>) {
+        let mut items = Vec::new();
+        let mut labels = Vec::new();
+        for i in 0..n {
+            let b = ((i * 37) % 101) as f32 / 50.0 - 1.0;
+            let d = ((i * 13) % 29) as f32 / 29.0;
+            let mut global = vec![0f32; pretrain::GLOBAL];
+            global[pretrain::NEAREST..pretrain::NEAREST + 3].copy_from_slice(&[1.0, b, d]);
+            labels.push(pretrain::FrameLabels {
+                cover: vec![],
+                who: vec![],
+                global,
+            });
+            let (x, y) = if signal {
+                (1.0 + d, 2.0 * b)
+            } else {
+                (
+                    ((i * 7) % 11) as f32 / 5.0,
+                    ((i * 5) % 13) as f32 / 6.0 - 1.0,
+                )
+            };
+            items.push(TrackItem {
+                history: vec![],
+                current: i,
+                instruction: String::new(),
+                waypoints: vec![[x, y, 0.0]; 10],
+            });
+        }
+        (items, labels)
+    }
+
+    #[test]
+    fn label_ridge_predicts_a_function_of_the_labels_and_not_noise() {
+        let (ti, tl) = items(120, true);
+        let (vi, vl) = items(40, true);
+        let (e, c) = label_ridge_final_err((&ti, &tl), (&vi, &vl), &[3], 9).unwrap();
+        assert!(e < 0.1 && c > 0.5, "signal: ridge {e} constant {c}");
+        let (ti, tl) = items(120, false);
+        let (vi, vl) = items(40, false);
+        let (e, c) = label_ridge_final_err((&ti, &tl), (&vi, &vl), &[3], 9).unwrap();
+        assert!(e > 0.8 * c, "noise: ridge {e} constant {c}");
+    }
 }

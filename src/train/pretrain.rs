@@ -71,6 +71,9 @@ pub const GLOBAL: usize = (2 * NamedColor::ALL.len() + 1) * 3;
 /// Crop pixels a person needs to count as seen in the frame summary.
 const MIN_SEEN_PX: u32 = 40;
 
+/// Extra weight of the cells showing a person in the local channels' loss.
+pub const PERSON_WEIGHT: f32 = 8.0;
+
 /// Share of a cell a person must cover for its attributes to be the cell's label.
 pub const MIN_SHARE: f32 = 0.08;
 
@@ -347,7 +350,17 @@ pub fn pretrain_tower(
         let sq = (&fine - &tgt)?.sqr()?;
         // Label channels ×4: the mean over all of them would otherwise let the
         // frame channels' easy zeros (unseen colours) hide the person channels.
-        let label_loss = sq.narrow(2, 0, TARGET_DIMS)?.mean_all()?;
+        // Person cells ×(1 + PERSON_WEIGHT) in the local channels: people cover a few
+        // percent of the cells, so the all-zero answer would otherwise be nearly optimal.
+        let w: Vec<f32> = idx
+            .iter()
+            .flat_map(|i| labels[*i].cover.iter())
+            .map(|&cv| if cv > 0.0 { 1.0 + PERSON_WEIGHT } else { 1.0 })
+            .collect();
+        let w = Tensor::from_vec(w, (b, n, 1), &dev)?;
+        let local = sq.narrow(2, 0, T_GLOBAL)?.broadcast_mul(&w)?.sum_all()?;
+        let frame = sq.narrow(2, T_GLOBAL, TARGET_DIMS - T_GLOBAL)?.sum_all()?;
+        let label_loss = ((local + frame)? / (b * n * TARGET_DIMS) as f64)?;
         let rest_loss = if c > TARGET_DIMS {
             sq.narrow(2, TARGET_DIMS, c - TARGET_DIMS)?.mean_all()?
         } else {
@@ -399,6 +412,40 @@ pub fn pretrain_tower(
         log.push(row);
     }
     Ok(log)
+}
+
+/// Share of well-covered cells (cover ≥ 0.5) whose shirt and pants channels
+/// both peak at the covering person's colours, over every frame of `bank`:
+/// the held-out check of the tower's local channels.
+pub fn cell_colour_acc(bank: &crate::train::FrameBank, labels: &[FrameLabels]) -> Result<f64> {
+    let (mut hit, mut total) = (0usize, 0usize);
+    let argmax = |v: &[f32]| {
+        v.iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .map_or(0, |(k, _)| k)
+    };
+    for (i, l) in labels.iter().enumerate().take(bank.len()) {
+        let t = bank
+            .tokens(i)?
+            .fine
+            .to_dtype(DType::F32)?
+            .to_vec2::<f32>()?;
+        for (j, w) in l.who.iter().enumerate() {
+            if let (Some(p), true, Some(row)) = (w, l.cover[j] >= 0.5, t.get(j)) {
+                if row.len() < T_PANTS + K {
+                    continue;
+                }
+                total += 1;
+                let shirt = argmax(&row[T_SHIRT..T_SHIRT + K]);
+                let pants = argmax(&row[T_PANTS..T_PANTS + K]);
+                if shirt == p.shirt as usize && pants == p.pants as usize {
+                    hit += 1;
+                }
+            }
+        }
+    }
+    Ok(hit as f64 / total.max(1) as f64)
 }
 
 #[cfg(test)]
@@ -467,6 +514,28 @@ mod tests {
         }
         // Too narrow a tower gets no targets rather than a panic.
         assert!(cell_targets(&l, TARGET_DIMS - 1).iter().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn colour_accuracy_scores_the_cells_a_person_covers() {
+        let l = one_person((224, 224), 112..224, 0..56, false);
+        let c = TARGET_DIMS;
+        let perfect =
+            Tensor::from_vec(cell_targets(&l, c), (64, c), &candle_core::Device::Cpu).unwrap();
+        let bank = |fine: Tensor| crate::train::FrameBank {
+            coarse: vec![Tensor::zeros((4, c), DType::F32, &candle_core::Device::Cpu).unwrap()],
+            fine: vec![fine],
+        };
+        let acc = cell_colour_acc(&bank(perfect.clone()), std::slice::from_ref(&l)).unwrap();
+        assert_eq!(acc, 1.0);
+        // Shirt channel 3 → 4 everywhere: every covered cell has the wrong shirt.
+        let mut v = perfect.to_vec2::<f32>().unwrap();
+        for row in &mut v {
+            row.swap(T_SHIRT + 3, T_SHIRT + 4);
+        }
+        let wrong = Tensor::new(v, &candle_core::Device::Cpu).unwrap();
+        let acc = cell_colour_acc(&bank(wrong), std::slice::from_ref(&l)).unwrap();
+        assert_eq!(acc, 0.0);
     }
 
     #[test]
