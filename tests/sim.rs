@@ -215,6 +215,13 @@ fn camera_expert_tracks_below_the_privileged_one() {
     eprintln!("camera expert {sc:?}, expert {sf:?}");
     assert!(sc.sr >= 0.3 && sc.tr > 0.6, "camera expert {sc:?}");
     assert!(sc.tr < sf.tr, "camera {sc:?} vs privileged {sf:?}");
+    // Without extrapolation it still follows, from the last sighting alone.
+    let re = run(Task::Stt, 12, 300, &|| {
+        Box::new(ExpertPolicy(trackvla::sim::expert::Expert::reactive()))
+    });
+    let sr = Summary::of(&re.iter().map(|r| r.metrics).collect::<Vec<_>>());
+    eprintln!("reactive expert {sr:?}");
+    assert!(sr.tr > 0.6 && sr.tr < sf.tr, "reactive {sr:?} vs privileged {sf:?}");
 }
 
 #[test]

@@ -33,6 +33,8 @@ pub enum PolicyKind {
     /// target, velocity from sightings): the ceiling of a teacher whose
     /// labels a frame-reading student could predict.
     ExpertCamera,
+    /// The camera-limited expert without extrapolation: heads for the last sighting.
+    ExpertReactive,
     /// Colour detector + visual servoing, from pixels only.
     Baseline,
     /// Never moves.
@@ -158,6 +160,7 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         (PolicyKind::Model, None) => "model",
         (PolicyKind::Expert, _) => "expert",
         (PolicyKind::ExpertCamera, _) => "expert-camera",
+        (PolicyKind::ExpertReactive, _) => "expert-reactive",
         (PolicyKind::Baseline, _) => "baseline",
         (PolicyKind::Standstill, _) => "standstill",
     };
@@ -178,6 +181,7 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         Ok(match kind {
             PolicyKind::Expert => Box::new(ExpertPolicy::default()),
             PolicyKind::ExpertCamera => Box::new(ExpertPolicy(Expert::camera())),
+            PolicyKind::ExpertReactive => Box::new(ExpertPolicy(Expert::reactive())),
             PolicyKind::Baseline => Box::new(BaselinePolicy::default()),
             PolicyKind::Standstill => Box::new(StandStill),
             PolicyKind::Model => match (&server, &model) {

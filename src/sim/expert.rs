@@ -27,6 +27,9 @@ pub struct Expert {
     /// a velocity estimated from its seen positions, not its true pose: the
     /// labels a frame-reading student can predict (a diagnostic teacher).
     pub camera_only: bool,
+    /// Extrapolate the target's motion over the plan (its velocity); off, the
+    /// plan heads for where the target is (was last seen) now: a purely reactive teacher.
+    pub predict: bool,
     trail: Vec<[f32; 2]>,
     /// Arc length (m) at each trail point.
     arc: Vec<f32>,
@@ -42,6 +45,7 @@ impl Default for Expert {
             v_cap: 2.0,
             v_back: 0.5,
             camera_only: false,
+            predict: true,
             trail: Vec::new(),
             arc: Vec::new(),
             progress: 0,
@@ -56,6 +60,14 @@ impl Expert {
         Self {
             camera_only: true,
             ..Self::default()
+        }
+    }
+
+    /// The camera-limited expert without extrapolation ([`Expert::predict`] off).
+    pub fn reactive() -> Self {
+        Self {
+            predict: false,
+            ..Self::camera()
         }
     }
 
@@ -116,11 +128,14 @@ impl Expert {
         if self.trail.is_empty() {
             self.push_trail(r);
         }
-        let (pos, vel) = if self.camera_only {
+        let (pos, mut vel) = if self.camera_only {
             self.sighted(sim)
         } else {
             (sim.target().pos, sim.target().vel)
         };
+        if !self.predict {
+            vel = [0.0; 2];
+        }
         self.push_trail(pos);
         let world = &sim.spec.world;
         let n = sim.cfg.num_waypoints;

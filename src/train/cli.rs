@@ -14,7 +14,7 @@ use crate::config::TrackVlaConfig;
 use crate::model::loader::{load_for_training, LoadOptions, PRESET_TOKENIZER};
 use crate::sim::episode::Task;
 use crate::sim::people::NamedColor;
-use crate::train::data::{collect, encode_frames, CollectOptions};
+use crate::train::data::{collect, encode_frames, CollectOptions, Teacher};
 use crate::train::pretrain::{cell_targets, copy_tower, pretrain_tower, PretrainOptions};
 use crate::train::{kmeans, set_anchors, train, validate, vocab, TrainOptions};
 
@@ -101,10 +101,10 @@ pub struct TrainArgs {
     /// check, and stop.
     #[arg(long, default_value_t = 0)]
     pub head_probe: usize,
-    /// Diagnostic: label tracking samples with the camera-limited expert
-    /// (last sighting of the target) instead of the privileged one.
-    #[arg(long)]
-    pub camera_labels: bool,
+    /// Who labels the tracking samples: the privileged expert (the recipe), or
+    /// for diagnostics the camera-limited or reactive expert.
+    #[arg(long, value_enum, default_value_t = Teacher::Expert)]
+    pub teacher: Teacher,
 }
 
 /// Overwrites the cached tokens of every frame with its [`cell_targets`]
@@ -284,7 +284,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         seed: a.seed,
         max_steps: a.max_steps,
         perturb: a.perturb,
-        camera_labels: a.camera_labels,
+        teacher: a.teacher,
         ..Default::default()
     };
     let bar = progress(a.episodes * a.tasks.len(), "collect", "episodes");

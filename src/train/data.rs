@@ -41,9 +41,8 @@ pub struct CollectOptions {
     pub vqa_stride: usize,
     /// Episodes simulated in parallel.
     pub jobs: usize,
-    /// Label the samples with the camera-limited expert ([`Expert::camera`])
-    /// while the privileged expert still drives.
-    pub camera_labels: bool,
+    /// Who labels the tracking samples (the privileged expert always drives).
+    pub teacher: Teacher,
 }
 
 impl Default for CollectOptions {
@@ -57,9 +56,21 @@ impl Default for CollectOptions {
             track_stride: 1,
             vqa_stride: 10,
             jobs: 2,
-            camera_labels: false,
+            teacher: Teacher::Expert,
         }
     }
+}
+
+/// The policy whose plans label the tracking samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, clap::ValueEnum)]
+pub enum Teacher {
+    /// The privileged expert (true pose and velocity of the target).
+    #[default]
+    Expert,
+    /// [`Expert::camera`]: last sighting, velocity from sightings.
+    Camera,
+    /// [`Expert::reactive`]: last sighting, no extrapolation.
+    Reactive,
 }
 
 /// Collected samples and every text they contain (for the vocabulary).
@@ -196,7 +207,11 @@ fn episode(
     let mut sim = Sim::new(spec, cfg);
     let mut renderer = Renderer::new(cfg.camera);
     let mut expert = Expert::default();
-    let mut teacher = Expert::camera();
+    let mut teacher = match opts.teacher {
+        Teacher::Expert => None,
+        Teacher::Camera => Some(Expert::camera()),
+        Teacher::Reactive => Some(Expert::reactive()),
+    };
     let mut judge = Judge::new(cfg.max_steps);
     let mut labels = Vec::new();
     let mut centres: Vec<Option<usize>> = Vec::new();
@@ -222,10 +237,9 @@ fn episode(
             &people,
         ));
         let wps = expert.act(&sim);
-        if opts.camera_labels {
-            labels.push(teacher.act(&sim));
-        } else {
-            labels.push(wps.clone());
+        match teacher.as_mut() {
+            Some(t) => labels.push(t.act(&sim)),
+            None => labels.push(wps.clone()),
         }
         let view = in_view(&sim);
         centres.push(central(&view, cfg.camera.width as f32));
