@@ -221,7 +221,10 @@ fn camera_expert_tracks_below_the_privileged_one() {
     });
     let sr = Summary::of(&re.iter().map(|r| r.metrics).collect::<Vec<_>>());
     eprintln!("reactive expert {sr:?}");
-    assert!(sr.tr > 0.6 && sr.tr < sf.tr, "reactive {sr:?} vs privileged {sf:?}");
+    assert!(
+        sr.tr > 0.6 && sr.tr < sf.tr,
+        "reactive {sr:?} vs privileged {sf:?}"
+    );
 }
 
 #[test]

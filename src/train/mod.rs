@@ -498,13 +498,8 @@ pub fn validate(
         return Ok(Validation::default());
     }
     let last = |w: &[[f32; 3]]| w.last().copied().unwrap_or([0.0; 3]);
-    let mut mean = [0f64; 2];
-    for it in items {
-        let l = last(&it.waypoints);
-        mean[0] += l[0] as f64 / n as f64;
-        mean[1] += l[1] as f64 / n as f64;
-    }
-    let (mut hit, mut err, mut cerr, mut side, mut sided) = (0usize, 0f64, 0f64, 0usize, 0usize);
+    let mut hit = 0usize;
+    let (mut pred, mut truth) = (Vec::with_capacity(n), Vec::with_capacity(n));
     let (mut conds, mut lateral) = (Vec::with_capacity(n), Vec::with_capacity(n));
     let mut perr = 0f64;
     for chunk in items.chunks(batch.max(1)) {
@@ -542,17 +537,12 @@ pub fn validate(
                 let g = last(&it.waypoints);
                 perr += xy_dist(w, &g) as f64;
             }
-            let (p, g) = (last(&out.best), last(&it.waypoints));
-            err += xy_dist(&p, &g) as f64;
-            cerr += ((mean[0] - g[0] as f64).powi(2) + (mean[1] - g[1] as f64).powi(2)).sqrt();
-            if g[1].abs() > 0.3 {
-                sided += 1;
-                if p[1].signum() == g[1].signum() {
-                    side += 1;
-                }
-            }
+            let p = last(&out.best);
+            pred.push([p[0] as f64, p[1] as f64]);
+            truth.push(last(&it.waypoints));
         }
     }
+    let (err, cerr, side_acc) = endpoint_scores(&pred, &truth);
     // Alternate blocks of 20 consecutive samples (≈ 10 s of an episode).
     let fold = |k: usize| -> (Vec<Vec<f64>>, Vec<f64>) {
         (0..n)
@@ -573,12 +563,35 @@ pub fn validate(
     Ok(Validation {
         samples: n,
         anchor_acc: hit as f64 / n as f64,
-        final_err_m: err / n as f64,
-        const_final_err_m: cerr / n as f64,
+        final_err_m: err,
+        const_final_err_m: cerr,
         positive_final_err_m: perr / n as f64,
-        side_acc: side as f64 / sided.max(1) as f64,
+        side_acc,
         cond_r2_lateral,
     })
+}
+
+/// Last-waypoint scores of predicted (x, y) against the expert plans' last
+/// waypoints: (mean error m, mean error of the best constant — the plans'
+/// mean — m, share of turns (|y| > 0.3 m) predicted on the right side).
+pub fn endpoint_scores(pred: &[[f64; 2]], truth: &[[f32; 3]]) -> (f64, f64, f64) {
+    let n = truth.len().max(1) as f64;
+    let mean = truth.iter().fold([0f64; 2], |m, g| {
+        [m[0] + g[0] as f64 / n, m[1] + g[1] as f64 / n]
+    });
+    let (mut err, mut cerr, mut side, mut sided) = (0f64, 0f64, 0usize, 0usize);
+    for (p, g) in pred.iter().zip(truth) {
+        let (gx, gy) = (g[0] as f64, g[1] as f64);
+        err += (p[0] - gx).hypot(p[1] - gy);
+        cerr += (mean[0] - gx).hypot(mean[1] - gy);
+        if gy.abs() > 0.3 {
+            sided += 1;
+            if p[1].signum() == gy.signum() {
+                side += 1;
+            }
+        }
+    }
+    (err / n, cerr / n, side as f64 / sided.max(1) as f64)
 }
 
 /// Scales every column but the last (the intercept) of `fit` to zero mean and
@@ -656,10 +669,10 @@ pub fn vqa_accuracy(model: &TrackVla, bank: &FrameBank, items: &[VqaItem]) -> Re
     })
 }
 
-/// Diagnostic ceiling: held-out last-waypoint error (m) of ridge regressions
-/// from the renderer's labels of the nearest person (seen, bearing, ln depth
-/// now and `lags` frames back) to the plan's last (x, y), and of the best
-/// constant; tells how much of the plan a frame-reading model can predict.
+/// Diagnostic ceiling: held-out error (m) of waypoint `wp` predicted by ridge
+/// regressions from [`label_features`] (the renderer's labels of the nearest
+/// person now and `lags` frames back), and of the best constant; tells how
+/// much of the plan a frame-reading model can predict.
 pub fn label_ridge_final_err(
     train: (&[TrackItem], &[pretrain::FrameLabels]),
     held_out: (&[TrackItem], &[pretrain::FrameLabels]),
@@ -669,44 +682,18 @@ pub fn label_ridge_final_err(
     let feats = |it: &TrackItem, labels: &[pretrain::FrameLabels]| label_features(it, labels, lags);
     let xt: Vec<Vec<f64>> = train.0.iter().map(|it| feats(it, train.1)).collect();
     let xv: Vec<Vec<f64>> = held_out.0.iter().map(|it| feats(it, held_out.1)).collect();
-    let last = |it: &TrackItem| it.waypoints.get(wp).copied().unwrap_or([0.0; 3]);
+    let at = |it: &TrackItem| it.waypoints.get(wp).copied().unwrap_or([0.0; 3]);
     let mut pred = vec![[0f64; 2]; xv.len()];
     for c in 0..2 {
-        let yt: Vec<f64> = train.0.iter().map(|it| last(it)[c] as f64).collect();
-        let d = xt.first().map_or(0, |r| r.len());
-        let mut a = nalgebra::DMatrix::<f64>::zeros(d, d);
-        let mut b = nalgebra::DVector::<f64>::zeros(d);
-        for (x, y) in xt.iter().zip(&yt) {
-            for i in 0..d {
-                b[i] += x[i] * y;
-                for j in 0..d {
-                    a[(i, j)] += x[i] * x[j];
-                }
-            }
-        }
-        for i in 0..d {
-            a[(i, i)] += 1e-3 * xt.len() as f64;
-        }
-        let w = a
-            .lu()
-            .solve(&b)
-            .ok_or_else(|| Error::Invalid("singular ridge system".into()))?;
+        let yt: Vec<f64> = train.0.iter().map(|it| at(it)[c] as f64).collect();
+        let w = pretrain::ridge_fit(&xt, &yt, 1e-3)?;
         for (p, x) in pred.iter_mut().zip(&xv) {
-            p[c] = x.iter().zip(w.iter()).map(|(a, b)| a * b).sum();
+            p[c] = x.iter().zip(&w).map(|(a, b)| a * b).sum();
         }
     }
-    let n = held_out.0.len().max(1) as f64;
-    let mean = held_out.0.iter().fold([0f64; 2], |m, it| {
-        let l = last(it);
-        [m[0] + l[0] as f64 / n, m[1] + l[1] as f64 / n]
-    });
-    let (mut err, mut cerr) = (0.0, 0.0);
-    for (p, it) in pred.iter().zip(held_out.0) {
-        let g = last(it);
-        err += ((p[0] - g[0] as f64).powi(2) + (p[1] - g[1] as f64).powi(2)).sqrt();
-        cerr += ((mean[0] - g[0] as f64).powi(2) + (mean[1] - g[1] as f64).powi(2)).sqrt();
-    }
-    Ok((err / n, cerr / n))
+    let truth: Vec<[f32; 3]> = held_out.0.iter().map(at).collect();
+    let (err, cerr, _) = endpoint_scores(&pred, &truth);
+    Ok((err, cerr))
 }
 
 /// The renderer's labels of the nearest person (seen, bearing, ln depth and
@@ -795,14 +782,8 @@ pub fn head_probe(
         );
     }
     let items: Vec<&TrackItem> = held_out.0.iter().collect();
-    let n = items.len().max(1) as f64;
-    let last = |w: &[[f32; 3]]| w.last().copied().unwrap_or([0.0; 3]);
-    let mean = items.iter().fold([0f64; 2], |m, it| {
-        let l = last(&it.waypoints);
-        [m[0] + l[0] as f64 / n, m[1] + l[1] as f64 / n]
-    });
-    let (mut err, mut cerr, mut side, mut sided) = (0f64, 0f64, 0usize, 0usize);
     let cfg = head.config();
+    let (mut pred, mut truth) = (Vec::new(), Vec::new());
     for chunk in items.chunks(32) {
         let cond = cond_of(chunk, held_out.1)?;
         let noise = Tensor::zeros(
@@ -812,26 +793,19 @@ pub fn head_probe(
         )?;
         let out = head.sample(&cond, &noise)?;
         for (b, it) in chunk.iter().enumerate() {
-            let best = out.best[b];
-            let g = last(&it.waypoints);
-            let traj_b = out
+            let plan = out
                 .trajectories
                 .get(b)?
-                .get(best)?
+                .get(out.best[b])?
                 .to_dtype(DType::F32)?
                 .to_vec2::<f32>()?;
-            let pl = traj_b.last().cloned().unwrap_or_else(|| vec![0.0; 3]);
-            err += ((pl[0] - g[0]) as f64).hypot((pl[1] - g[1]) as f64);
-            cerr += (mean[0] - g[0] as f64).hypot(mean[1] - g[1] as f64);
-            if g[1].abs() > 0.3 {
-                sided += 1;
-                if pl[1].signum() == g[1].signum() {
-                    side += 1;
-                }
-            }
+            let p = plan.last().map_or([0.0; 2], |w| [w[0] as f64, w[1] as f64]);
+            pred.push(p);
+            truth.push(it.waypoints.last().copied().unwrap_or([0.0; 3]));
         }
     }
-    Ok((side as f64 / sided.max(1) as f64, err / n, cerr / n))
+    let (err, cerr, side) = endpoint_scores(&pred, &truth);
+    Ok((side, err, cerr))
 }
 
 #[cfg(test)]

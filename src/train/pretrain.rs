@@ -629,6 +629,30 @@ fn bearing_r2(
     ridge_r2((&xt, &yt), (&xv, &yv), 1e-3)
 }
 
+/// Ridge weights (penalty `penalty` per sample) fitting `y` from the rows `x`
+/// (which should end with a constant 1 for the intercept).
+pub fn ridge_fit(x: &[Vec<f64>], y: &[f64], penalty: f64) -> Result<Vec<f64>> {
+    let d = x.first().map_or(0, |r| r.len());
+    let mut a = nalgebra::DMatrix::<f64>::zeros(d, d);
+    let mut b = nalgebra::DVector::<f64>::zeros(d);
+    for (r, t) in x.iter().zip(y) {
+        for i in 0..d {
+            b[i] += r[i] * t;
+            for j in 0..d {
+                a[(i, j)] += r[i] * r[j];
+            }
+        }
+    }
+    for i in 0..d {
+        a[(i, i)] += penalty * x.len() as f64;
+    }
+    let w = a
+        .lu()
+        .solve(&b)
+        .ok_or_else(|| Error::Invalid("singular ridge system".into()))?;
+    Ok(w.iter().copied().collect())
+}
+
 /// Ridge regression (penalty `penalty` per sample) fitted on `train`, R² on
 /// `held_out`; rows should end with a constant 1 for the intercept. 0 when
 /// either set is empty.
@@ -641,24 +665,7 @@ pub fn ridge_r2(
     if xt.is_empty() || xv.is_empty() {
         return Ok(0.0);
     }
-    let d = xt[0].len();
-    let mut a = nalgebra::DMatrix::<f64>::zeros(d, d);
-    let mut b = nalgebra::DVector::<f64>::zeros(d);
-    for (x, y) in xt.iter().zip(yt) {
-        for i in 0..d {
-            b[i] += x[i] * y;
-            for j in 0..d {
-                a[(i, j)] += x[i] * x[j];
-            }
-        }
-    }
-    for i in 0..d {
-        a[(i, i)] += penalty * xt.len() as f64;
-    }
-    let w = a
-        .lu()
-        .solve(&b)
-        .ok_or_else(|| Error::Invalid("singular ridge system".into()))?;
+    let w = ridge_fit(xt, yt, penalty)?;
     let mean = yv.iter().sum::<f64>() / yv.len() as f64;
     let (mut ss_res, mut ss_tot) = (0.0, 0.0);
     for (x, y) in xv.iter().zip(yv) {
