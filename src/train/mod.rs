@@ -326,6 +326,18 @@ pub fn batch_loss(
     })
 }
 
+/// AdamW over `vars` with the run's learning rate and weight decay.
+fn adamw(vars: Vec<Var>, opts: &TrainOptions) -> Result<AdamW> {
+    Ok(AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr: opts.lr,
+            weight_decay: opts.weight_decay,
+            ..Default::default()
+        },
+    )?)
+}
+
 /// The model's variables whose names pass `keep`, sorted by name.
 pub fn vars_where(model: &TrackVla, keep: impl Fn(&str) -> bool) -> Result<Vec<(String, Var)>> {
     let map = model
@@ -403,14 +415,7 @@ pub fn train(
     mut on_step: impl FnMut(&LogRow),
 ) -> Result<Vec<LogRow>> {
     let vars: Vec<Var> = trainable_vars(model)?.into_iter().map(|(_, v)| v).collect();
-    let mut opt = AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr: opts.lr,
-            weight_decay: opts.weight_decay,
-            ..Default::default()
-        },
-    )?;
+    let mut opt = adamw(vars, opts)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
     let t0 = std::time::Instant::now();
     let mut log = Vec::new();
@@ -756,14 +761,7 @@ pub fn head_probe(
     .into_iter()
     .map(|(_, v)| v)
     .collect();
-    let mut opt = AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr: opts.lr,
-            weight_decay: opts.weight_decay,
-            ..Default::default()
-        },
-    )?;
+    let mut opt = adamw(vars, opts)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
     for step in 0..opts.steps {
         opt.set_learning_rate(lr_at(opts, step));
