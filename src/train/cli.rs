@@ -227,38 +227,16 @@ fn plot_series(series: &[([u8; 3], Vec<f32>)], path: &std::path::Path) -> anyhow
     Ok(())
 }
 
-/// `loss.png`: total (black), MSE (red), BCE (blue) and text (green) losses of the LLM phase.
-fn plot_losses(rows: &[crate::train::LogRow], path: &std::path::Path) -> anyhow::Result<()> {
-    let col = |f: fn(&crate::train::LogRow) -> f32| rows.iter().map(f).collect::<Vec<f32>>();
-    plot_series(
-        &[
-            ([0, 0, 0], col(|r| r.loss)),
-            ([200, 30, 30], col(|r| r.mse)),
-            ([30, 30, 200], col(|r| r.bce)),
-            ([30, 150, 30], col(|r| r.text)),
-        ],
-        path,
-    )
-}
-
-/// `pretrain_loss.png`: total (black), cover (red), colour (blue) and frame
-/// (green) losses of the tower pre-training.
-fn plot_pretrain(
-    rows: &[crate::train::pretrain::PretrainRow],
-    path: &std::path::Path,
-) -> anyhow::Result<()> {
-    let col = |f: fn(&crate::train::pretrain::PretrainRow) -> f32| {
-        rows.iter().map(f).collect::<Vec<f32>>()
-    };
-    plot_series(
-        &[
-            ([0, 0, 0], col(|r| r.loss)),
-            ([200, 30, 30], col(|r| r.cover)),
-            ([30, 30, 200], col(|r| r.colour)),
-            ([30, 150, 30], col(|r| r.frame)),
-        ],
-        path,
-    )
+/// Plots four series of a log, taken from each row by `f`, in black, red,
+/// blue and green.
+fn plot_rows<R>(rows: &[R], f: [fn(&R) -> f32; 4], path: &std::path::Path) -> anyhow::Result<()> {
+    const COLOURS: [[u8; 3]; 4] = [[0, 0, 0], [200, 30, 30], [30, 30, 200], [30, 150, 30]];
+    let series: Vec<([u8; 3], Vec<f32>)> = COLOURS
+        .iter()
+        .zip(f)
+        .map(|(c, f)| (*c, rows.iter().map(f).collect()))
+        .collect();
+    plot_series(&series, path)
 }
 
 /// Runs the whole training recipe.
@@ -342,7 +320,12 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         )?;
         bar.finish();
         pre_log.flush()?;
-        plot_pretrain(&pre_rows, &a.out.join("pretrain_loss.png"))?;
+        // pretrain_loss.png: total, cover, colour, frame.
+        plot_rows(
+            &pre_rows,
+            [|r| r.loss, |r| r.cover, |r| r.colour, |r| r.frame],
+            &a.out.join("pretrain_loss.png"),
+        )?;
     }
 
     // Vocabulary, normalisation and anchors from the data.
@@ -519,7 +502,12 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     bar.finish();
     log_file.flush()?;
     crate::model::loader::save_checkpoint(&model, tok_json.as_bytes(), &a.out, DType::F32)?;
-    plot_losses(&rows, &a.out.join("loss.png"))?;
+    // loss.png: total, MSE, BCE, text.
+    plot_rows(
+        &rows,
+        [|r| r.loss, |r| r.mse, |r| r.bce, |r| r.text],
+        &a.out.join("loss.png"),
+    )?;
     let v = validate(&model, &val_bank, &val.track, 16)?;
     eprintln!(
         "held-out: {} samples, anchor acc {:.3}, final-waypoint error {:.3} m (constant plan {:.3} m), side acc {:.3}",

@@ -377,12 +377,6 @@ pub fn pretrain_tower(
                 .contiguous()?
                 .flatten_all()?
                 .to_vec1()?;
-            let argmax = |v: &[f32]| {
-                v.iter()
-                    .enumerate()
-                    .max_by(|a, b| a.1.total_cmp(b.1))
-                    .map_or(0, |(k, _)| k)
-            };
             acc = cells
                 .iter()
                 .filter(|(r, s, p)| {
@@ -414,17 +408,19 @@ pub fn pretrain_tower(
     Ok(log)
 }
 
+/// Index of the largest value (0 for an empty slice).
+fn argmax(v: &[f32]) -> usize {
+    v.iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(0, |(k, _)| k)
+}
+
 /// Share of well-covered cells (cover ≥ 0.5) whose shirt and pants channels
 /// both peak at the covering person's colours, over every frame of `bank`:
 /// the held-out check of the tower's local channels.
 pub fn cell_colour_acc(bank: &crate::train::FrameBank, labels: &[FrameLabels]) -> Result<f64> {
     let (mut hit, mut total) = (0usize, 0usize);
-    let argmax = |v: &[f32]| {
-        v.iter()
-            .enumerate()
-            .max_by(|a, b| a.1.total_cmp(b.1))
-            .map_or(0, |(k, _)| k)
-    };
     for (i, l) in labels.iter().enumerate().take(bank.len()) {
         let t = bank
             .tokens(i)?
