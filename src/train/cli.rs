@@ -105,6 +105,62 @@ pub struct TrainArgs {
     /// for diagnostics the camera-limited or reactive expert.
     #[arg(long, value_enum, default_value_t = Teacher::Expert)]
     pub teacher: Teacher,
+    /// β, the weight of the auxiliary plan read-out from the LLM's last
+    /// hidden state (training only; 0: SPEC §1's loss alone).
+    #[arg(long, default_value_t = 0.0)]
+    pub plan_probe: f64,
+    /// Start the projector, LLM and action head from this checkpoint folder
+    /// (tensors of the same name and shape; the anchors are fitted anew).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Reuse the frozen vision tower of this checkpoint folder (an earlier
+    /// run's pre-training) instead of pre-training one.
+    #[arg(long)]
+    pub tower: Option<PathBuf>,
+    /// Closed-loop check at every held-out check: this many STT and DT
+    /// episodes (seed `--loop-seed`) driven by the model; the checkpoint with
+    /// the best mean tracking rate is kept in `OUT/best` (0: off).
+    #[arg(long, default_value_t = 0)]
+    pub loop_check: usize,
+    /// Episode seed of the closed-loop check (disjoint from training and
+    /// from the evaluation's seed 1000).
+    #[arg(long, default_value_t = 4242)]
+    pub loop_seed: u64,
+}
+
+/// Closed-loop check of the checkpoint in `dir`: `episodes` STT and DT
+/// episodes of `seed`, driven by the model as `trackvla eval` drives it.
+/// Returns (task, SR, TR) per task.
+fn closed_loop_check(
+    dir: &std::path::Path,
+    episodes: usize,
+    seed: u64,
+) -> anyhow::Result<Vec<(Task, f32, f32)>> {
+    use crate::sim::eval::{evaluate, Batch, RunOptions};
+    use crate::sim::policy::{ModelPolicy, Policy};
+    let model = std::sync::Arc::new(crate::model::loader::load_model(
+        &dir.to_string_lossy(),
+        &LoadOptions::default(),
+    )?);
+    let make = || -> Result<Box<dyn Policy>, crate::sim::SimError> {
+        Ok(Box::new(ModelPolicy::new(model.clone())))
+    };
+    let mut out = Vec::new();
+    for task in [Task::Stt, Task::Dt] {
+        let batch = Batch {
+            task,
+            episodes,
+            seed,
+            cfg: crate::sim::episode::SimConfig::default(),
+            opts: RunOptions::default(),
+            jobs: 2,
+        };
+        let r = evaluate(&batch, &make, &|_| Ok(()))?;
+        let m: Vec<_> = r.iter().map(|r| r.metrics).collect();
+        let s = crate::sim::metrics::Summary::of(&m);
+        out.push((task, s.sr, s.tr));
+    }
+    Ok(out)
 }
 
 /// Overwrites the cached tokens of every frame with its [`cell_targets`]
@@ -288,7 +344,11 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     // Vision tower pre-training on the collected frames, then frozen.
     std::fs::create_dir_all(&a.out)?;
     let mut pre_rows = Vec::new();
-    if a.pretrain_steps > 0 {
+    if let Some(dir) = &a.tower {
+        let n = crate::train::pretrain::load_tower(&dir.join("model.safetensors"), &collector)
+            .with_context(|| format!("loading the tower of {}", dir.display()))?;
+        tracing::info!(from = %dir.display(), tensors = n, "reusing a pre-trained tower");
+    } else if a.pretrain_steps > 0 {
         let bar = progress(a.pretrain_steps, "pretrain", "steps");
         let popts = PretrainOptions {
             steps: a.pretrain_steps,
@@ -349,6 +409,12 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let k = head.num_anchors;
     let model = load_for_training(cfg.clone(), tok, &opts)?;
     copy_tower(&collector, &model)?;
+    if let Some(dir) = &a.init {
+        let vars = crate::train::trainable_vars(&model)?;
+        let n = crate::train::pretrain::load_vars(&dir.join("model.safetensors"), &vars, false)
+            .with_context(|| format!("initialising from {}", dir.display()))?;
+        tracing::info!(from = %dir.display(), set = n, of = vars.len(), "initialised from a checkpoint");
+    }
     drop(collector);
     let mut bank = encode_frames(&model, &data.crops, 32)?;
     let mut val_bank = encode_frames(&model, &val.crops, 32)?;
@@ -390,6 +456,41 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
                 "label ridge ceiling"
             );
         }
+    }
+    // How much of each plan value (waypoints 5 and 10: x, y, θ) a perfect
+    // reader of the nearest person's labels could predict (ridge, held-out R²).
+    let feats = |items: &[crate::train::TrackItem], labels| -> Vec<Vec<f64>> {
+        items
+            .iter()
+            .map(|it| crate::train::label_features(it, labels, &[]))
+            .collect()
+    };
+    let (xt, xv) = (
+        feats(&data.track, &data.labels),
+        feats(&val.track, &val.labels),
+    );
+    for wp in [4usize, 9] {
+        let mut r2s = [0f64; 3];
+        for (ch, r2) in r2s.iter_mut().enumerate() {
+            let y = |items: &[crate::train::TrackItem]| -> Vec<f64> {
+                items
+                    .iter()
+                    .map(|it| it.waypoints.get(wp).map_or(0.0, |w| w[ch] as f64))
+                    .collect()
+            };
+            *r2 = crate::train::pretrain::ridge_r2(
+                (&xt, &y(&data.track)),
+                (&xv, &y(&val.track)),
+                1e-3,
+            )?;
+        }
+        tracing::info!(
+            wp,
+            x = r2s[0],
+            y = r2s[1],
+            theta = r2s[2],
+            "plan value R² from perfect labels"
+        );
     }
     if a.head_probe > 0 {
         let popts = TrainOptions {
@@ -444,6 +545,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         lr: a.lr,
         warmup_steps: (a.steps / 30).max(10),
         seed: a.seed,
+        plan_probe: a.plan_probe,
         ..Default::default()
     };
     let log_path = a.out.join("train_log.jsonl");
@@ -458,6 +560,9 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             positive_err_m = v.positive_final_err_m,
             side_acc = v.side_acc,
             cond_r2 = v.cond_r2_lateral,
+            heading_err = v.heading_err_rad,
+            const_heading_err = v.const_heading_err_rad,
+            cond_r2_heading = v.cond_r2_heading,
             "held-out"
         );
         if let Ok(s) = serde_json::to_string(&serde_json::json!({"step": step, "validation": v})) {
@@ -471,6 +576,38 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             Err(e) => tracing::warn!("validation failed: {e}"),
         }
     }
+    // Closed-loop checks: the checkpoint is written to OUT/check, driven
+    // through the episodes, and copied to OUT/best when its mean TR is the best so far.
+    let mut best_tr = f32::NEG_INFINITY;
+    let mut loop_log = std::fs::File::create(a.out.join("loop_log.jsonl"))?;
+    let mut loop_check = |step: usize| -> anyhow::Result<()> {
+        let check = a.out.join("check");
+        crate::model::loader::save_checkpoint(&model, tok_json.as_bytes(), &check, DType::F32)?;
+        let t = Instant::now();
+        let res = closed_loop_check(&check, a.loop_check, a.loop_seed)?;
+        let tr = res.iter().map(|r| r.2).sum::<f32>() / res.len().max(1) as f32;
+        let row = serde_json::json!({
+            "step": step,
+            "episodes_per_task": a.loop_check,
+            "seed": a.loop_seed,
+            "tasks": res.iter().map(|(t, sr, tr)| serde_json::json!({"task": t.name(), "sr": sr, "tr": tr})).collect::<Vec<_>>(),
+            "mean_tr": tr,
+            "secs": t.elapsed().as_secs_f64(),
+        });
+        writeln!(loop_log, "{row}")?;
+        loop_log.flush()?;
+        tracing::info!(step, mean_tr = tr, ?res, "closed-loop check");
+        if tr > best_tr {
+            best_tr = tr;
+            let best = a.out.join("best");
+            std::fs::create_dir_all(&best)?;
+            for f in ["config.json", "model.safetensors", "tokenizer.json"] {
+                std::fs::copy(check.join(f), best.join(f))?;
+            }
+            std::fs::write(best.join("step.txt"), format!("{step}\n"))?;
+        }
+        Ok(())
+    };
     let bar = progress(a.steps, "train", "steps");
     let deadline = t_start + Duration::from_secs_f64(a.minutes * 60.0);
     let rows = train(
@@ -484,14 +621,20 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             bar.inc(1);
             if r.step % 10 == 0 {
                 bar.set_message(format!(
-                    "loss {:.3} (mse {:.4} bce {:.4} text {:.3})",
-                    r.loss, r.mse, r.bce, r.text
+                    "loss {:.3} (mse {:.4} bce {:.4} text {:.3} probe {:.4})",
+                    r.loss, r.mse, r.bce, r.text, r.probe
                 ));
             }
             if a.val_every > 0 && (r.step + 1) % a.val_every == 0 {
                 match validate(&model, &val_bank, &val.track, 16) {
                     Ok(v) => log_val(r.step + 1, &v, &mut val_log),
                     Err(e) => tracing::warn!("validation failed: {e}"),
+                }
+                if a.loop_check > 0 {
+                    match loop_check(r.step + 1) {
+                        Ok(()) => {}
+                        Err(e) => tracing::warn!("closed-loop check failed: {e}"),
+                    }
                 }
             }
             if let Ok(s) = serde_json::to_string(r) {
@@ -502,6 +645,11 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     bar.finish();
     log_file.flush()?;
     crate::model::loader::save_checkpoint(&model, tok_json.as_bytes(), &a.out, DType::F32)?;
+    if a.loop_check > 0 && a.val_every > 0 && rows.len() % a.val_every != 0 {
+        if let Err(e) = loop_check(rows.len()) {
+            tracing::warn!("closed-loop check failed: {e}");
+        }
+    }
     // loss.png: total, MSE, BCE, text.
     plot_rows(
         &rows,

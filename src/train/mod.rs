@@ -105,6 +105,9 @@ pub struct TrainOptions {
     /// Training timesteps are drawn from U{0..t_max-1}.
     pub t_max: usize,
     pub seed: u64,
+    /// β: weight of the auxiliary plan read-out ([`PlanProbe`]); 0 trains
+    /// with SPEC §1's loss alone.
+    pub plan_probe: f64,
 }
 
 impl Default for TrainOptions {
@@ -121,7 +124,41 @@ impl Default for TrainOptions {
             alpha: 1.0,
             t_max: 50,
             seed: 0,
+            plan_probe: 0.0,
         }
+    }
+}
+
+/// Training-time auxiliary read-out: a linear map from the condition (the
+/// LLM's last hidden state) to the normalised teacher plan, trained by MSE.
+/// It gives the LLM a direct gradient to carry the plan in its last
+/// position, which the anchor classifier can then read; the head's
+/// attention alone passes almost nothing back while its scores sit at the
+/// marginal. Not part of the checkpoint (inference never uses it).
+pub struct PlanProbe {
+    w: Var,
+    b: Var,
+}
+
+impl PlanProbe {
+    /// A zero read-out from width `d` to `out` plan values.
+    pub fn new(d: usize, out: usize, dev: &candle_core::Device) -> Result<Self> {
+        Ok(Self {
+            w: Var::zeros((d, out), DType::F32, dev)?,
+            b: Var::zeros(out, DType::F32, dev)?,
+        })
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        vec![self.w.clone(), self.b.clone()]
+    }
+
+    /// `(B, D)` conditions → `(B, out)` normalised plans.
+    pub fn forward(&self, cond: &Tensor) -> Result<Tensor> {
+        Ok(cond
+            .to_dtype(DType::F32)?
+            .matmul(self.w.as_tensor())?
+            .broadcast_add(self.b.as_tensor())?)
     }
 }
 
@@ -143,6 +180,8 @@ pub struct BatchLoss {
     pub mse: f32,
     pub bce: f32,
     pub text: f32,
+    /// MSE of the plan read-out (0 without one).
+    pub probe: f32,
 }
 
 /// Planar (x, y) distance of two waypoints, metres.
@@ -247,6 +286,7 @@ pub fn batch_loss(
     track: &[&TrackItem],
     vqa: &[&VqaItem],
     opts: &TrainOptions,
+    probe: Option<&PlanProbe>,
     rng: &mut impl Rng,
 ) -> Result<BatchLoss> {
     let head = model.action_head().ok_or(Error::NoActionHead)?;
@@ -280,7 +320,7 @@ pub fn batch_loss(
     let (hv, vpads) = llm.forward_sequences(&vqa_seqs)?;
 
     // Tracking: condition = last position of each tracking sample.
-    let (mut track_loss, mut mse_v, mut bce_v) = (None, 0f32, 0f32);
+    let (mut track_loss, mut mse_v, mut bce_v, mut probe_v) = (None, 0f32, 0f32, 0f32);
     if !track.is_empty() {
         let h = h.ok_or_else(|| Error::Invalid("no tracking batch".into()))?;
         let l = h.dim(1)?;
@@ -289,7 +329,25 @@ pub fn batch_loss(
         let (mse, bce) = head_loss(head, &cond, &wps, opts, rng)?;
         mse_v = mse.to_dtype(DType::F32)?.to_scalar::<f32>()?;
         bce_v = bce.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-        track_loss = Some((mse + (bce * opts.lambda)?)?);
+        let mut loss = (mse + (bce * opts.lambda)?)?.to_dtype(DType::F32)?;
+        if let Some(p) = probe {
+            let nw = head.config().num_waypoints;
+            let flat: Vec<f32> = wps
+                .iter()
+                .flat_map(|w| w.iter().flatten())
+                .copied()
+                .collect();
+            let gt = Tensor::from_vec(flat, (wps.len(), nw, 3), &dev)?.to_dtype(cond.dtype())?;
+            let gt = head
+                .normalise(&gt)?
+                .reshape((wps.len(), nw * 3))?
+                .clamp(-1f32, 1f32)?
+                .to_dtype(DType::F32)?;
+            let aux = (p.forward(&cond)? - gt)?.sqr()?.mean_all()?;
+            probe_v = aux.to_scalar::<f32>()?;
+            loss = (loss + (aux * opts.plan_probe)?)?;
+        }
+        track_loss = Some(loss);
     }
 
     // Text: cross-entropy of every answer token (EOS included).
@@ -312,8 +370,8 @@ pub fn batch_loss(
         text_loss = Some((ce * opts.alpha)?);
     }
     let total = match (track_loss, text_loss) {
-        (Some(a), Some(b)) => (a.to_dtype(DType::F32)? + b)?,
-        (Some(a), None) => a.to_dtype(DType::F32)?,
+        (Some(a), Some(b)) => (a + b)?,
+        (Some(a), None) => a,
         (None, Some(b)) => b,
         (None, None) => return Err(Error::Invalid("empty batch".into())),
     };
@@ -323,6 +381,7 @@ pub fn batch_loss(
         mse: mse_v,
         bce: bce_v,
         text: text_v,
+        probe: probe_v,
     })
 }
 
@@ -400,6 +459,8 @@ pub struct LogRow {
     pub mse: f32,
     pub bce: f32,
     pub text: f32,
+    /// MSE of the plan read-out (0 without one).
+    pub probe: f32,
     pub secs: f64,
 }
 
@@ -414,7 +475,24 @@ pub fn train(
     deadline: Option<std::time::Instant>,
     mut on_step: impl FnMut(&LogRow),
 ) -> Result<Vec<LogRow>> {
-    let vars: Vec<Var> = trainable_vars(model)?.into_iter().map(|(_, v)| v).collect();
+    let mut vars: Vec<Var> = trainable_vars(model)?.into_iter().map(|(_, v)| v).collect();
+    let probe = match opts.plan_probe > 0.0 {
+        true => {
+            let nw = model
+                .config
+                .action_head
+                .as_ref()
+                .ok_or(Error::NoActionHead)?
+                .num_waypoints;
+            Some(PlanProbe::new(
+                model.config.llm.hidden_size,
+                nw * 3,
+                model.device(),
+            )?)
+        }
+        false => None,
+    };
+    vars.extend(probe.iter().flat_map(PlanProbe::vars));
     let mut opt = adamw(vars, opts)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
     let t0 = std::time::Instant::now();
@@ -432,7 +510,7 @@ pub fn train(
         let vb: Vec<&VqaItem> = (0..opts.batch_vqa.min(vqa.len()))
             .map(|_| &vqa[rng.random_range(0..vqa.len())])
             .collect();
-        let l = batch_loss(model, bank, &tb, &vb, opts, &mut rng)?;
+        let l = batch_loss(model, bank, &tb, &vb, opts, probe.as_ref(), &mut rng)?;
         opt.backward_step(&l.total)?;
         let row = LogRow {
             step,
@@ -442,6 +520,7 @@ pub fn train(
             mse: l.mse,
             bce: l.bce,
             text: l.text,
+            probe: l.probe,
             secs: t0.elapsed().as_secs_f64(),
         };
         if !row.loss.is_finite() {
@@ -478,6 +557,14 @@ pub struct Validation {
     /// Tells a condition without the target's position (the LLM's fault)
     /// from a head that does not use it.
     pub cond_r2_lateral: f64,
+    /// Mean absolute error (rad) of the chosen plan's heading at its middle
+    /// waypoint: what a follower that mostly turns to face the target
+    /// (pure pursuit on a short plan steers by θ) gets right or wrong.
+    pub heading_err_rad: f64,
+    /// The same for the best constant (the plans' mean heading there).
+    pub const_heading_err_rad: f64,
+    /// As `cond_r2_lateral`, for that heading.
+    pub cond_r2_heading: f64,
 }
 
 /// Runs [`Validation`] over `items` in batches of `batch`.
@@ -506,6 +593,8 @@ pub fn validate(
     let mut hit = 0usize;
     let (mut pred, mut truth) = (Vec::with_capacity(n), Vec::with_capacity(n));
     let (mut conds, mut lateral) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mut heading, mut heading_pred) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let mid = |w: &[[f32; 3]]| w.get(w.len() / 2).copied().unwrap_or([0.0; 3]);
     let mut perr = 0f64;
     for chunk in items.chunks(batch.max(1)) {
         let hists: Vec<Vec<crate::model::FrameTokens>> = chunk
@@ -533,6 +622,8 @@ pub fn validate(
             c.push(1.0);
             conds.push(c);
             lateral.push(last(&it.waypoints)[1] as f64);
+            heading.push(mid(&it.waypoints)[2] as f64);
+            heading_pred.push(mid(&out.best)[2] as f64);
             let pos = nearest_anchor(&anchors, &it.waypoints);
             if out.best_index == pos {
                 hit += 1;
@@ -549,22 +640,35 @@ pub fn validate(
     }
     let (err, cerr, side_acc) = endpoint_scores(&pred, &truth);
     // Alternate blocks of 20 consecutive samples (≈ 10 s of an episode).
-    let fold = |k: usize| -> (Vec<Vec<f64>>, Vec<f64>) {
-        (0..n)
-            .filter(|i| (i / 20) % 2 == k)
-            .map(|i| (conds[i].clone(), lateral[i]))
-            .unzip()
-    };
-    let ((mut xa, ya), (mut xb, yb)) = (fold(0), fold(1));
-    let cond_r2_lateral = if xa.len().min(xb.len()) < 10 {
-        0.0
-    } else {
+    let cond_r2 = |y: &[f64]| -> Result<f64> {
+        let fold = |k: usize| -> (Vec<Vec<f64>>, Vec<f64>) {
+            (0..n)
+                .filter(|i| (i / 20) % 2 == k)
+                .map(|i| (conds[i].clone(), y[i]))
+                .unzip()
+        };
+        let ((mut xa, ya), (mut xb, yb)) = (fold(0), fold(1));
+        if xa.len().min(xb.len()) < 10 {
+            return Ok(0.0);
+        }
         // Features standardised on the fitting fold, so the penalty (strong:
         // a few hundred samples of a 128+-wide state) does not erase
         // informative directions of small variance.
         standardise(&mut xa, &mut xb);
-        crate::train::pretrain::ridge_r2((&xa, &ya), (&xb, &yb), 0.1)?
+        crate::train::pretrain::ridge_r2((&xa, &ya), (&xb, &yb), 0.1)
     };
+    let cond_r2_lateral = cond_r2(&lateral)?;
+    let cond_r2_heading = cond_r2(&heading)?;
+    let mean_heading = heading.iter().sum::<f64>() / n as f64;
+    let ang = |a: f64, b: f64| crate::control::wrap_angle((a - b) as f32).abs() as f64;
+    let heading_err_rad = heading_pred
+        .iter()
+        .zip(&heading)
+        .map(|(p, g)| ang(*p, *g))
+        .sum::<f64>()
+        / n as f64;
+    let const_heading_err_rad =
+        heading.iter().map(|g| ang(mean_heading, *g)).sum::<f64>() / n as f64;
     Ok(Validation {
         samples: n,
         anchor_acc: hit as f64 / n as f64,
@@ -573,6 +677,9 @@ pub fn validate(
         positive_final_err_m: perr / n as f64,
         side_acc,
         cond_r2_lateral,
+        heading_err_rad,
+        const_heading_err_rad,
+        cond_r2_heading,
     })
 }
 
@@ -853,5 +960,61 @@ mod ceiling_tests {
         let (vi, vl) = items(40, false);
         let (e, c) = label_ridge_final_err((&ti, &tl), (&vi, &vl), &[3], 9).unwrap();
         assert!(e > 0.8 * c, "noise: ridge {e} constant {c}");
+    }
+}
+
+#[cfg(test)]
+mod plan_probe_tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The read-out learns a linear plan code and, once it is non-zero,
+    /// passes a gradient back into the condition (the LLM's last state).
+    #[test]
+    fn plan_probe_learns_and_feeds_the_condition() -> Result<()> {
+        let dev = Device::Cpu;
+        let (b, d, out) = (16usize, 6usize, 4usize);
+        let c: Vec<f32> = (0..b * d)
+            .map(|i| ((i * 7919) % 97) as f32 / 48.0 - 1.0)
+            .collect();
+        let cond = Var::from_vec(c, (b, d), &dev)?;
+        let w_true: Vec<f32> = (0..d * out)
+            .map(|i| ((i * 31) % 11) as f32 / 5.0 - 1.0)
+            .collect();
+        let target = cond
+            .as_tensor()
+            .matmul(&Tensor::from_vec(w_true, (d, out), &dev)?)?
+            .detach();
+        let probe = PlanProbe::new(d, out, &dev)?;
+        let mut opt = adamw(
+            probe.vars(),
+            &TrainOptions {
+                lr: 0.05,
+                ..Default::default()
+            },
+        )?;
+        let mse = |p: &PlanProbe| -> Result<Tensor> {
+            Ok((p.forward(cond.as_tensor())? - &target)?
+                .sqr()?
+                .mean_all()?)
+        };
+        let first = mse(&probe)?.to_scalar::<f32>()?;
+        for _ in 0..400 {
+            opt.backward_step(&mse(&probe)?)?;
+        }
+        let loss = mse(&probe)?;
+        let last = loss.to_scalar::<f32>()?;
+        assert!(last < 0.02 * first, "probe MSE {first} -> {last}");
+        // A probe that does not fit yet pushes the condition.
+        let shifted = (target.clone() + 1.0)?;
+        let l = (probe.forward(cond.as_tensor())? - shifted)?
+            .sqr()?
+            .mean_all()?;
+        let g = l.backward()?;
+        let gc = g
+            .get(cond.as_tensor())
+            .ok_or_else(|| Error::Invalid("no gradient for the condition".into()))?;
+        assert!(gc.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+        Ok(())
     }
 }

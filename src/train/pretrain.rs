@@ -263,6 +263,40 @@ pub fn copy_tower(from: &TrackVla, to: &TrackVla) -> Result<()> {
     Ok(())
 }
 
+/// Sets every tower variable of `to` from the tensors of the same name in a
+/// checkpoint file (a tower pre-trained by an earlier run, reused frozen).
+pub fn load_tower(file: &std::path::Path, to: &TrackVla) -> Result<usize> {
+    load_vars(file, &tower_vars(to)?, true)
+}
+
+/// Sets `vars` from the tensors of the same name and shape in a checkpoint
+/// file; returns how many were set. `strict`: a missing or reshaped tensor
+/// is an error (else it is skipped, e.g. a vocabulary of another size).
+pub fn load_vars(file: &std::path::Path, vars: &[(String, Var)], strict: bool) -> Result<usize> {
+    let stored = candle_core::safetensors::load(file, &candle_core::Device::Cpu)?;
+    let mut set = 0;
+    for (name, v) in vars {
+        let t = match stored.get(name) {
+            Some(t) if t.dims() == v.dims() => t,
+            Some(t) if strict => {
+                return Err(Error::Invalid(format!(
+                    "{name}: {:?} in {} but {:?} in the model",
+                    t.dims(),
+                    file.display(),
+                    v.dims()
+                )))
+            }
+            None if strict => {
+                return Err(Error::Invalid(format!("{} has no {name}", file.display())))
+            }
+            _ => continue,
+        };
+        v.set(&t.to_device(v.device())?.to_dtype(v.dtype())?)?;
+        set += 1;
+    }
+    Ok(set)
+}
+
 /// Pixel values `(F, 3, S, S)` of cached centre crops, normalised as the
 /// model's preprocessor does.
 pub fn crops_to_pixels(crops: &[&image::RgbImage], model: &TrackVla) -> Result<Tensor> {
@@ -719,5 +753,63 @@ mod bearing_tests {
         let (vb, vl) = frames(40, false);
         let r2 = mean_token_bearing_r2((&tb, &tl), (&vb, &vl)).unwrap();
         assert!(r2 < 0.5, "no signal: R² {r2}");
+    }
+}
+
+#[cfg(test)]
+mod load_tests {
+    use super::*;
+    use crate::config::TrackVlaConfig;
+    use crate::model::loader::{load_for_training, save_checkpoint, LoadOptions, PRESET_TOKENIZER};
+
+    fn model(seed: u64) -> TrackVla {
+        let cfg = TrackVlaConfig::preset("tiny").expect("tiny preset");
+        let tok = tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER).expect("tokenizer");
+        let opts = LoadOptions {
+            seed,
+            ..Default::default()
+        };
+        load_for_training(cfg, tok, &opts).expect("model")
+    }
+
+    fn first(vars: &[(String, Var)]) -> Vec<f32> {
+        vars[0]
+            .1
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    }
+
+    /// A reused tower is the saved one, the rest of the model is untouched,
+    /// and a tensor that is not in the file is an error when strict.
+    #[test]
+    fn load_tower_copies_the_tower_only() {
+        let (a, b) = (model(1), model(2));
+        let dir = tempfile::tempdir().unwrap();
+        save_checkpoint(&a, PRESET_TOKENIZER, dir.path(), DType::F32).unwrap();
+        let file = dir.path().join("model.safetensors");
+        let llm_before = first(&crate::train::trainable_vars(&b).unwrap());
+        let n = load_tower(&file, &b).unwrap();
+        assert_eq!(n, tower_vars(&b).unwrap().len());
+        assert_eq!(
+            first(&tower_vars(&a).unwrap()),
+            first(&tower_vars(&b).unwrap())
+        );
+        assert_eq!(
+            llm_before,
+            first(&crate::train::trainable_vars(&b).unwrap())
+        );
+        assert_ne!(
+            llm_before,
+            first(&crate::train::trainable_vars(&a).unwrap())
+        );
+        let stray = vec![(
+            "no.such.tensor".to_string(),
+            tower_vars(&b).unwrap()[0].1.clone(),
+        )];
+        assert!(load_vars(&file, &stray, true).is_err());
+        assert_eq!(load_vars(&file, &stray, false).unwrap(), 0);
     }
 }
