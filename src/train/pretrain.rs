@@ -772,14 +772,17 @@ mod load_tests {
         load_for_training(cfg, tok, &opts).expect("model")
     }
 
-    fn first(vars: &[(String, Var)]) -> Vec<f32> {
-        vars[0]
-            .1
-            .as_tensor()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap()
+    /// Every value of `vars`, in name order.
+    fn all(vars: &[(String, Var)]) -> Vec<f32> {
+        vars.iter()
+            .flat_map(|(_, v)| {
+                v.as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+            .collect()
     }
 
     /// A reused tower is the saved one, the rest of the model is untouched,
@@ -790,21 +793,15 @@ mod load_tests {
         let dir = tempfile::tempdir().unwrap();
         save_checkpoint(&a, PRESET_TOKENIZER, dir.path(), DType::F32).unwrap();
         let file = dir.path().join("model.safetensors");
-        let llm_before = first(&crate::train::trainable_vars(&b).unwrap());
+        let rest = |m: &TrackVla| all(&crate::train::trainable_vars(m).unwrap());
+        let tower = |m: &TrackVla| all(&tower_vars(m).unwrap());
+        let llm_before = rest(&b);
+        assert_ne!(tower(&a), tower(&b), "seeds 1 and 2 draw different towers");
+        assert_ne!(llm_before, rest(&a));
         let n = load_tower(&file, &b).unwrap();
         assert_eq!(n, tower_vars(&b).unwrap().len());
-        assert_eq!(
-            first(&tower_vars(&a).unwrap()),
-            first(&tower_vars(&b).unwrap())
-        );
-        assert_eq!(
-            llm_before,
-            first(&crate::train::trainable_vars(&b).unwrap())
-        );
-        assert_ne!(
-            llm_before,
-            first(&crate::train::trainable_vars(&a).unwrap())
-        );
+        assert_eq!(tower(&a), tower(&b));
+        assert_eq!(llm_before, rest(&b));
         let stray = vec![(
             "no.such.tensor".to_string(),
             tower_vars(&b).unwrap()[0].1.clone(),
