@@ -457,38 +457,19 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             );
         }
     }
-    // How much of each plan value (waypoints 5 and 10: x, y, θ) a perfect
-    // reader of the nearest person's labels could predict (ridge, held-out R²).
-    let feats = |items: &[crate::train::TrackItem], labels| -> Vec<Vec<f64>> {
-        items
-            .iter()
-            .map(|it| crate::train::label_features(it, labels, &[]))
-            .collect()
-    };
-    let (xt, xv) = (
-        feats(&data.track, &data.labels),
-        feats(&val.track, &val.labels),
-    );
+    // How much of each plan value (waypoints 5 and 10) a perfect reader of
+    // the nearest person's labels could predict.
     for wp in [4usize, 9] {
-        let mut r2s = [0f64; 3];
-        for (ch, r2) in r2s.iter_mut().enumerate() {
-            let y = |items: &[crate::train::TrackItem]| -> Vec<f64> {
-                items
-                    .iter()
-                    .map(|it| it.waypoints.get(wp).map_or(0.0, |w| w[ch] as f64))
-                    .collect()
-            };
-            *r2 = crate::train::pretrain::ridge_r2(
-                (&xt, &y(&data.track)),
-                (&xv, &y(&val.track)),
-                1e-3,
-            )?;
-        }
+        let r2 = crate::train::label_ridge_r2(
+            (&data.track, &data.labels),
+            (&val.track, &val.labels),
+            wp,
+        )?;
         tracing::info!(
             wp,
-            x = r2s[0],
-            y = r2s[1],
-            theta = r2s[2],
+            x = r2[0],
+            y = r2[1],
+            theta = r2[2],
             "plan value R² from perfect labels"
         );
     }

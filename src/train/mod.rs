@@ -132,9 +132,9 @@ impl Default for TrainOptions {
 /// Training-time auxiliary read-out: a linear map from the condition (the
 /// LLM's last hidden state) to the normalised teacher plan, trained by MSE.
 /// It gives the LLM a direct gradient to carry the plan in its last
-/// position, which the anchor classifier can then read; the head's
-/// attention alone passes almost nothing back while its scores sit at the
-/// marginal. Not part of the checkpoint (inference never uses it).
+/// position, where the anchor classifier can read it (a diagnostic: in
+/// session 5 it did not make the LLM learn this much faster, see
+/// docs/TRAINING.md). Not part of the checkpoint (inference never uses it).
 pub struct PlanProbe {
     w: Var,
     b: Var,
@@ -209,6 +209,27 @@ fn softplus(x: &Tensor) -> Result<Tensor> {
     Ok((relu + log1p)?)
 }
 
+/// Teacher plans in the head's normalised space, clipped to [−1, 1] like the
+/// head's output: `(B, Nw·3)` in `dt`.
+fn normalised_plans(
+    head: &crate::model::action_head::ActionHead,
+    waypoints: &[&[[f32; 3]]],
+    dev: &candle_core::Device,
+    dt: DType,
+) -> Result<Tensor> {
+    let nw = head.config().num_waypoints;
+    let flat: Vec<f32> = waypoints
+        .iter()
+        .flat_map(|w| w.iter().flatten())
+        .copied()
+        .collect();
+    let gt = Tensor::from_vec(flat, (waypoints.len(), nw, 3), dev)?.to_dtype(dt)?;
+    Ok(head
+        .normalise(&gt)?
+        .reshape((waypoints.len(), nw * 3))?
+        .clamp(-1f32, 1f32)?)
+}
+
 /// The action head's part of SPEC §1's loss for conditions `cond` `(B, D)` and
 /// the expert's plans: (MSE of the positive anchor's x̂₀ averaged over the
 /// Nw·3 values, BCE summed over the M anchors), each a mean over the batch.
@@ -231,7 +252,6 @@ pub fn head_loss(
         .map(|a| a.into_iter().map(|w| [w[0], w[1], w[2]]).collect())
         .collect();
     let a = head.normalise(&anchors_t)?.reshape((1, m, nw * 3))?;
-    let mut gt: Vec<f32> = Vec::with_capacity(bt * nw * 3);
     let mut pos = Vec::with_capacity(bt);
     let mut onehot = vec![0f32; bt * m];
     let mut ts = Vec::with_capacity(bt);
@@ -244,7 +264,6 @@ pub fn head_loss(
                 w.len()
             )));
         }
-        gt.extend(w.iter().flatten());
         let p = nearest_anchor(&anchors, w);
         pos.push(p as u32);
         onehot[b * m + p] = 1.0;
@@ -255,9 +274,7 @@ pub fn head_loss(
         c1.push((1.0 - ab).sqrt() as f32);
     }
     let dt = a.dtype();
-    let gt = head.normalise(&Tensor::from_vec(gt, (bt, nw, 3), &dev)?.to_dtype(dt)?)?;
-    // Plans outside the normalised range are clipped like the head's output.
-    let gt = gt.reshape((bt, nw * 3))?.clamp(-1f32, 1f32)?;
+    let gt = normalised_plans(head, waypoints, &dev, dt)?;
     let eps: Vec<f32> = (0..bt * m * nw * 3)
         .map(|_| rand_distr::StandardNormal.sample(rng))
         .collect();
@@ -331,18 +348,7 @@ pub fn batch_loss(
         bce_v = bce.to_dtype(DType::F32)?.to_scalar::<f32>()?;
         let mut loss = (mse + (bce * opts.lambda)?)?.to_dtype(DType::F32)?;
         if let Some(p) = probe {
-            let nw = head.config().num_waypoints;
-            let flat: Vec<f32> = wps
-                .iter()
-                .flat_map(|w| w.iter().flatten())
-                .copied()
-                .collect();
-            let gt = Tensor::from_vec(flat, (wps.len(), nw, 3), &dev)?.to_dtype(cond.dtype())?;
-            let gt = head
-                .normalise(&gt)?
-                .reshape((wps.len(), nw * 3))?
-                .clamp(-1f32, 1f32)?
-                .to_dtype(DType::F32)?;
+            let gt = normalised_plans(head, &wps, &dev, DType::F32)?;
             let aux = (p.forward(&cond)? - gt)?.sqr()?.mean_all()?;
             probe_v = aux.to_scalar::<f32>()?;
             loss = (loss + (aux * opts.plan_probe)?)?;
@@ -806,6 +812,34 @@ pub fn label_ridge_final_err(
     let truth: Vec<[f32; 3]> = held_out.0.iter().map(at).collect();
     let (err, cerr, _) = endpoint_scores(&pred, &truth);
     Ok((err, cerr))
+}
+
+/// Diagnostic ceiling: held-out R² of each plan value (x, y, θ) of waypoint
+/// `wp` predicted by ridge regressions from [`label_features`] of the
+/// current frame; tells which part of the teacher's plan a frame reader can learn.
+pub fn label_ridge_r2(
+    train: (&[TrackItem], &[pretrain::FrameLabels]),
+    held_out: (&[TrackItem], &[pretrain::FrameLabels]),
+    wp: usize,
+) -> Result<[f64; 3]> {
+    let xs = |(items, labels): (&[TrackItem], &[pretrain::FrameLabels])| -> Vec<Vec<f64>> {
+        items
+            .iter()
+            .map(|it| label_features(it, labels, &[]))
+            .collect()
+    };
+    let (xt, xv) = (xs(train), xs(held_out));
+    let ys = |items: &[TrackItem], c: usize| -> Vec<f64> {
+        items
+            .iter()
+            .map(|it| it.waypoints.get(wp).map_or(0.0, |w| w[c] as f64))
+            .collect()
+    };
+    let mut r2 = [0f64; 3];
+    for (c, r) in r2.iter_mut().enumerate() {
+        *r = pretrain::ridge_r2((&xt, &ys(train.0, c)), (&xv, &ys(held_out.0, c)), 1e-3)?;
+    }
+    Ok(r2)
 }
 
 /// The renderer's labels of the nearest person (seen, bearing, ln depth and
