@@ -995,6 +995,20 @@ mod ceiling_tests {
         let (e, c) = label_ridge_final_err((&ti, &tl), (&vi, &vl), &[3], 9).unwrap();
         assert!(e > 0.8 * c, "noise: ridge {e} constant {c}");
     }
+
+    #[test]
+    fn plan_value_r2_tells_predictable_values_from_noise() {
+        let (ti, tl) = items(120, true);
+        let (vi, vl) = items(40, true);
+        let r2 = label_ridge_r2((&ti, &tl), (&vi, &vl), 9).unwrap();
+        assert!(r2[0] > 0.95 && r2[1] > 0.95, "signal: {r2:?}");
+        let (ti, tl) = items(120, false);
+        let (vi, vl) = items(40, false);
+        let r2 = label_ridge_r2((&ti, &tl), (&vi, &vl), 9).unwrap();
+        // (x, y) of the noise items are index patterns a quadratic in (b, d)
+        // explains only partly; θ is constant there.
+        assert!(r2[0] < 0.5 && r2[1] < 0.5, "noise: {r2:?}");
+    }
 }
 
 #[cfg(test)]
