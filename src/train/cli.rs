@@ -110,7 +110,8 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 0.0)]
     pub plan_probe: f64,
     /// Start the projector, LLM and action head from this checkpoint folder
-    /// (tensors of the same name and shape; the anchors are fitted anew).
+    /// (tensors of the same name and shape; the anchors are fitted anew) and
+    /// keep its tokenizer.
     #[arg(long)]
     pub init: Option<PathBuf>,
     /// Reuse the frozen vision tower of this checkpoint folder (an earlier
@@ -393,7 +394,12 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         .into_iter()
         .chain(data.texts.iter().cloned())
         .collect();
-    let tok_json = vocab::build_tokenizer_json(corpus.iter().map(|s| s.as_str()))?;
+    // Starting from a checkpoint keeps its vocabulary, so its embeddings line up.
+    let tok_json = match &a.init {
+        Some(dir) => std::fs::read_to_string(dir.join("tokenizer.json"))
+            .with_context(|| format!("reading {}/tokenizer.json", dir.display()))?,
+        None => vocab::build_tokenizer_json(corpus.iter().map(|s| s.as_str()))?,
+    };
     let tok = tokenizers::Tokenizer::from_bytes(tok_json.as_bytes())
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     cfg.llm.vocab_size = tok.get_vocab_size(true);
