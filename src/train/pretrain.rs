@@ -253,13 +253,11 @@ pub fn tower_vars(model: &TrackVla) -> Result<Vec<(String, Var)>> {
 
 /// Copies every tower variable of `from` into `to` (same architecture).
 pub fn copy_tower(from: &TrackVla, to: &TrackVla) -> Result<()> {
-    let dst: std::collections::HashMap<String, Var> = tower_vars(to)?.into_iter().collect();
-    for (name, v) in tower_vars(from)? {
-        let d = dst
-            .get(&name)
-            .ok_or_else(|| Error::Invalid(format!("target model has no {name}")))?;
-        d.set(v.as_tensor())?;
-    }
+    let source: std::collections::HashMap<String, Tensor> = tower_vars(from)?
+        .into_iter()
+        .map(|(k, v)| (k, v.as_tensor().clone()))
+        .collect();
+    set_vars(&tower_vars(to)?, &source, true, "the source model")?;
     Ok(())
 }
 
@@ -274,21 +272,30 @@ pub fn load_tower(file: &std::path::Path, to: &TrackVla) -> Result<usize> {
 /// is an error (else it is skipped, e.g. a vocabulary of another size).
 pub fn load_vars(file: &std::path::Path, vars: &[(String, Var)], strict: bool) -> Result<usize> {
     let stored = candle_core::safetensors::load(file, &candle_core::Device::Cpu)?;
+    set_vars(vars, &stored, strict, &file.display().to_string())
+}
+
+/// Sets `vars` from the tensors of the same name and shape in `source`
+/// (named `origin` in errors); returns how many were set. `strict`: a
+/// missing or reshaped tensor is an error, else it is skipped.
+fn set_vars(
+    vars: &[(String, Var)],
+    source: &std::collections::HashMap<String, Tensor>,
+    strict: bool,
+    origin: &str,
+) -> Result<usize> {
     let mut set = 0;
     for (name, v) in vars {
-        let t = match stored.get(name) {
+        let t = match source.get(name) {
             Some(t) if t.dims() == v.dims() => t,
             Some(t) if strict => {
                 return Err(Error::Invalid(format!(
-                    "{name}: {:?} in {} but {:?} in the model",
+                    "{name}: {:?} in {origin} but {:?} in the model",
                     t.dims(),
-                    file.display(),
                     v.dims()
                 )))
             }
-            None if strict => {
-                return Err(Error::Invalid(format!("{} has no {name}", file.display())))
-            }
+            None if strict => return Err(Error::Invalid(format!("{origin} has no {name}"))),
             _ => continue,
         };
         v.set(&t.to_device(v.device())?.to_dtype(v.dtype())?)?;
