@@ -107,6 +107,8 @@ enum Cmd {
     Eval(trackvla::sim::cli::EvalArgs),
     /// Train the tiny TrackVLA in the simulator and write a checkpoint folder.
     Train(trackvla::train::cli::TrainArgs),
+    /// Redraw a loss-curve PNG from training logs (several runs end to end).
+    Plot(trackvla::train::cli::PlotArgs),
     /// Held-out recognition (VQA) accuracy of a checkpoint on simulator episodes.
     VqaEval(trackvla::train::cli::VqaEvalArgs),
     /// Robot client: stream frames, follow the trajectories at 50 Hz (see docs/CLIENT.md).
@@ -240,6 +242,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Serve(args) => trackvla::server::cli::serve_main(args)?,
         Cmd::Eval(args) => trackvla::sim::cli::run_eval(args)?,
         Cmd::Train(args) => trackvla::train::cli::train_main(args)?,
+        Cmd::Plot(args) => trackvla::train::cli::plot_main(args)?,
         Cmd::VqaEval(args) => trackvla::train::cli::vqa_eval_main(args)?,
         Cmd::Client(args) => trackvla::client::cli::client_main(args)?,
         Cmd::Bench(args) => trackvla::bench::bench_main(args)?,

@@ -20,14 +20,25 @@ fn trajectory(turn: f32) -> Vec<[f32; 3]> {
         .collect()
 }
 
-#[test]
-fn training_learns_a_colour_conditioned_policy_and_answer() {
+/// The fixture's tiny model, a word tokenizer, and a synthetic task: the
+/// colour of the frame decides the trajectory and the answer.
+struct Setup {
+    model: trackvla::model::TrackVla,
+    tok_json: String,
+    bank: FrameBank,
+    track: Vec<TrackItem>,
+    vqa: Vec<VqaItem>,
+}
+
+const COLOURS: [(&str, [u8; 3], f32); 2] = [
+    ("red", [220u8, 30, 30], 1.0f32),
+    ("blue", [30, 30, 220], -1.0f32),
+];
+
+fn setup() -> Setup {
     let mut cfg = TrackVlaConfig::from_file(&fixtures().join("ckpt-f32/config.json")).unwrap();
     cfg.llm.tie_word_embeddings = true;
-    let colours = [
-        ("red", [220u8, 30, 30], 1.0f32),
-        ("blue", [30, 30, 220], -1.0f32),
-    ];
+    let colours = COLOURS;
     let corpus = [
         "Follow the person",
         "What color is the wall?",
@@ -94,7 +105,52 @@ fn training_learns_a_colour_conditioned_policy_and_answer() {
     }
     let anchors = kmeans::kmeans_pp(&pts, 40, 20, 0);
     train::set_anchors(&model, &anchors).unwrap();
+    Setup {
+        model,
+        tok_json,
+        bank,
+        track,
+        vqa,
+    }
+}
 
+/// `stop_after` replays the start of a longer run exactly (same schedule,
+/// same samples), which is how a run stopped by its time budget is reproduced.
+#[test]
+fn stop_after_replays_the_start_of_a_longer_run() {
+    let opts = TrainOptions {
+        steps: 12,
+        batch_track: 2,
+        batch_vqa: 1,
+        warmup_steps: 3,
+        ..Default::default()
+    };
+    let a = setup();
+    let full = train::train(&a.model, &a.bank, &a.track, &a.vqa, &opts, None, |_| {}).unwrap();
+    let b = setup();
+    let short = TrainOptions {
+        stop_after: Some(5),
+        ..opts.clone()
+    };
+    let part = train::train(&b.model, &b.bank, &b.track, &b.vqa, &short, None, |_| {}).unwrap();
+    assert_eq!((full.len(), part.len()), (12, 5));
+    for (f, p) in full.iter().zip(&part) {
+        assert_eq!((f.step, f.lr, f.loss), (p.step, p.lr, p.loss));
+    }
+    // The schedule is the 12-step one: no decay to the end at step 5.
+    assert!(part[4].lr > 0.5 * opts.lr, "{:?}", part[4]);
+}
+
+#[test]
+fn training_learns_a_colour_conditioned_policy_and_answer() {
+    let Setup {
+        model,
+        tok_json,
+        bank,
+        track,
+        vqa,
+    } = setup();
+    let colours = COLOURS;
     let opts = TrainOptions {
         steps: 800,
         batch_track: 4,

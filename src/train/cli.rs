@@ -57,6 +57,15 @@ pub struct TrainArgs {
     /// Optimiser steps (the cosine schedule spans them; `--minutes` may stop earlier).
     #[arg(long, default_value_t = 3000)]
     pub steps: usize,
+    /// Frames each recognition question is asked over: the last N up to the
+    /// current one, as a session's VQA sees its history (1: the current frame
+    /// only, as the runs behind weights/tiny were trained).
+    #[arg(long, default_value_t = 32)]
+    pub vqa_frames: usize,
+    /// Stop after this many optimiser steps, the schedule still spanning
+    /// `--steps`: replays exactly a run that `--minutes` stopped early.
+    #[arg(long)]
+    pub stop_after: Option<usize>,
     /// Tracking samples per step (as many VQA samples: 1:1).
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
@@ -114,6 +123,10 @@ pub struct TrainArgs {
     /// keep its tokenizer.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// With `--init`: keep its anchors and trajectory normalisation instead
+    /// of fitting them anew, so its action head is continued, not re-aimed.
+    #[arg(long, requires = "init")]
+    pub keep_anchors: bool,
     /// Reuse the frozen vision tower of this checkpoint folder (an earlier
     /// run's pre-training) instead of pre-training one.
     #[arg(long)]
@@ -238,8 +251,13 @@ fn normalisation(trajs: &[Vec<[f32; 3]>]) -> ([f32; 3], [f32; 3]) {
 }
 
 /// Draws loss curves (log scale, one colour per series, each smoothed with a
-/// running mean over 1 % of the run) as a PNG.
-fn plot_series(series: &[([u8; 3], Vec<f32>)], path: &std::path::Path) -> anyhow::Result<()> {
+/// running mean over 1 % of the run) as a PNG, with a light grey line at every
+/// power of ten and a grey line at each step of `marks` (where joined logs meet).
+fn plot_series(
+    series: &[([u8; 3], Vec<f32>)],
+    marks: &[usize],
+    path: &std::path::Path,
+) -> anyhow::Result<()> {
     let (w, h) = (800u32, 400u32);
     let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
     let (lmin, lmax) = series
@@ -256,6 +274,24 @@ fn plot_series(series: &[([u8; 3], Vec<f32>)], path: &std::path::Path) -> anyhow
     }
     let n = len.max(2) as f32;
     let span = (lmax - lmin).max(1e-3);
+    let y_of = |l: f32| (h as f32 - 10.0 - (l - lmin) / span * (h - 20) as f32) as i64;
+    let x_of = |i: usize| (i as f32 / (n - 1.0) * (w - 20) as f32) as i64 + 10;
+    for decade in (lmin.ceil() as i32)..=(lmax.floor() as i32) {
+        let y = y_of(decade as f32);
+        if (0..h as i64).contains(&y) {
+            for x in 0..w {
+                img.put_pixel(x, y as u32, image::Rgb([220, 220, 220]));
+            }
+        }
+    }
+    for &m in marks {
+        let x = x_of(m);
+        if (0..w as i64).contains(&x) {
+            for y in (0..h).filter(|y| y % 6 < 3) {
+                img.put_pixel(x as u32, y, image::Rgb([150, 150, 150]));
+            }
+        }
+    }
     for (colour, vals) in series {
         let k = (vals.len() / 100).max(1);
         let mut prev: Option<(i64, i64)> = None;
@@ -265,8 +301,7 @@ fn plot_series(series: &[([u8; 3], Vec<f32>)], path: &std::path::Path) -> anyhow
             if v <= 0.0 || !v.is_finite() {
                 continue;
             }
-            let x = (i as f32 / (n - 1.0) * (w - 20) as f32) as i64 + 10;
-            let y = (h as f32 - 10.0 - (v.log10() - lmin) / span * (h - 20) as f32) as i64;
+            let (x, y) = (x_of(i), y_of(v.log10()));
             if let Some((px, py)) = prev {
                 let steps = (x - px).abs().max((y - py).abs()).max(1);
                 for s in 0..=steps {
@@ -293,7 +328,88 @@ fn plot_rows<R>(rows: &[R], f: [fn(&R) -> f32; 4], path: &std::path::Path) -> an
         .zip(f)
         .map(|(c, f)| (*c, rows.iter().map(f).collect()))
         .collect();
-    plot_series(&series, path)
+    plot_series(&series, &[], path)
+}
+
+/// The `k` anchors stored in a checkpoint, one flat (x, y, θ)… row each.
+fn init_anchors(path: &std::path::Path, k: usize) -> anyhow::Result<Vec<Vec<f32>>> {
+    let tensors = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let t = tensors
+        .get("model.action_head.anchors")
+        .with_context(|| format!("{} has no model.action_head.anchors", path.display()))?;
+    let rows: Vec<Vec<f32>> = t.to_dtype(DType::F32)?.flatten_from(1)?.to_vec2()?;
+    anyhow::ensure!(
+        rows.len() == k,
+        "{} has {} anchors, the config {k}",
+        path.display(),
+        rows.len()
+    );
+    Ok(rows)
+}
+
+/// Flags of `trackvla plot`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct PlotArgs {
+    /// JSON-lines logs (`train_log.jsonl`, `pretrain_log.jsonl`), joined end
+    /// to end in this order (a run continued with `--init` after another).
+    #[arg(required = true)]
+    pub logs: Vec<PathBuf>,
+    /// Up to four numeric fields of each row, drawn black, red, blue, green.
+    #[arg(long, value_delimiter = ',', default_values_t = ["loss".to_string(), "mse".to_string(), "bce".to_string(), "text".to_string()])]
+    pub fields: Vec<String>,
+    /// Output PNG.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Redraws a loss-curve PNG (as `loss.png`; dashed lines where logs meet) from logs, e.g. for a chain of
+/// runs or one stopped before it wrote its own.
+pub fn plot_main(a: PlotArgs) -> anyhow::Result<()> {
+    const COLOURS: [[u8; 3]; 4] = [[0, 0, 0], [200, 30, 30], [30, 30, 200], [30, 150, 30]];
+    anyhow::ensure!(
+        !a.fields.is_empty() && a.fields.len() <= COLOURS.len(),
+        "--fields takes one to four names, got {}",
+        a.fields.len()
+    );
+    let mut series: Vec<([u8; 3], Vec<f32>)> = COLOURS
+        .iter()
+        .zip(&a.fields)
+        .map(|(c, _)| (*c, Vec::new()))
+        .collect();
+    let mut marks = Vec::new();
+    for path in &a.logs {
+        if !series[0].1.is_empty() {
+            marks.push(series[0].1.len());
+        }
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        for (i, line) in text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+        {
+            let row: serde_json::Value = serde_json::from_str(line)
+                .with_context(|| format!("{}:{}: not JSON", path.display(), i + 1))?;
+            for (field, (_, vals)) in a.fields.iter().zip(series.iter_mut()) {
+                let v = row
+                    .get(field)
+                    .and_then(serde_json::Value::as_f64)
+                    .with_context(|| {
+                        format!("{}:{}: no numeric field {field:?}", path.display(), i + 1)
+                    })?;
+                vals.push(v as f32);
+            }
+        }
+    }
+    plot_series(&series, &marks, &a.out)?;
+    eprintln!(
+        "{}: {} rows of {}",
+        a.out.display(),
+        series[0].1.len(),
+        a.fields.join(", ")
+    );
+    Ok(())
 }
 
 /// Runs the whole training recipe.
@@ -320,6 +436,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         max_steps: a.max_steps,
         perturb: a.perturb,
         teacher: a.teacher,
+        vqa_frames: a.vqa_frames.min(cfg.history_frames),
         ..Default::default()
     };
     let bar = progress(a.episodes * a.tasks.len(), "collect", "episodes");
@@ -405,7 +522,16 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     cfg.llm.vocab_size = tok.get_vocab_size(true);
     cfg.llm.tie_word_embeddings = true;
     let trajs: Vec<Vec<[f32; 3]>> = data.track.iter().map(|t| t.waypoints.clone()).collect();
-    let (off, sc) = normalisation(&trajs);
+    let (off, sc) = match (&a.init, a.keep_anchors) {
+        (Some(dir), true) => {
+            let c = TrackVlaConfig::from_file(&dir.join("config.json"))?;
+            let h = c
+                .action_head
+                .context("--init checkpoint has no action head")?;
+            (h.traj_offset, h.traj_scale)
+        }
+        _ => normalisation(&trajs),
+    };
     let head = cfg
         .action_head
         .as_mut()
@@ -520,7 +646,10 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         .iter()
         .map(|t| t.iter().flatten().copied().collect())
         .collect();
-    let centres = kmeans::kmeans_pp(&flat, k, 50, a.seed);
+    let centres = match (&a.init, a.keep_anchors) {
+        (Some(dir), true) => init_anchors(&dir.join("model.safetensors"), k)?,
+        _ => kmeans::kmeans_pp(&flat, k, 50, a.seed),
+    };
     set_anchors(&model, &centres)?;
 
     // Optimisation.
@@ -533,6 +662,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         warmup_steps: (a.steps / 30).max(10),
         seed: a.seed,
         plan_probe: a.plan_probe,
+        stop_after: a.stop_after,
         ..Default::default()
     };
     let log_path = a.out.join("train_log.jsonl");
@@ -694,6 +824,10 @@ pub struct VqaEvalArgs {
     /// Episode seed (training uses 0..=99 and their held-out derivations).
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
+    /// Frames each question is asked over (the last N up to the current
+    /// one, as a session's VQA sees them; 1: the current frame alone).
+    #[arg(long, default_value_t = 32)]
+    pub vqa_frames: usize,
     /// Print the result as one JSON line.
     #[arg(long)]
     pub json: bool,
@@ -708,6 +842,7 @@ pub fn vqa_eval_main(a: VqaEvalArgs) -> anyhow::Result<()> {
         seed: a.seed,
         perturb: 0.0,
         track_stride: usize::MAX,
+        vqa_frames: a.vqa_frames.min(model.config.history_frames),
         ..Default::default()
     };
     let bar = progress(a.episodes * copts.tasks.len(), "collect", "episodes");
@@ -726,4 +861,47 @@ pub fn vqa_eval_main(a: VqaEvalArgs) -> anyhow::Result<()> {
         println!("{acc}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Joined logs make one PNG; a missing field or a non-JSON row is an
+    /// error that names the file and line.
+    #[test]
+    fn plot_joins_logs_and_names_bad_rows() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("a.jsonl");
+        let b = dir.path().join("b.jsonl");
+        let rows = |k: f32| -> String {
+            (0..30)
+                .map(|i| format!("{{\"loss\":{},\"mse\":{}}}\n", k / (i + 1) as f32, 0.1))
+                .collect()
+        };
+        std::fs::write(&a, rows(10.0)).unwrap();
+        std::fs::write(&b, rows(1.0)).unwrap();
+        let out = dir.path().join("p.png");
+        let args = |logs: Vec<PathBuf>, fields: &[&str]| PlotArgs {
+            logs,
+            fields: fields.iter().map(|s| s.to_string()).collect(),
+            out: out.clone(),
+        };
+        plot_main(args(vec![a.clone(), b.clone()], &["loss", "mse"])).unwrap();
+        let img = image::open(&out).unwrap().to_rgb8();
+        assert_eq!(img.dimensions(), (800, 400));
+        // The black loss curve and the grey seam where the logs meet are drawn.
+        let black = img.pixels().filter(|p| p.0 == [0, 0, 0]).count();
+        let seam = img.pixels().filter(|p| p.0 == [150, 150, 150]).count();
+        assert!(black > 100 && seam > 100, "black {black}, seam {seam}");
+        let e = plot_main(args(vec![a.clone()], &["loss", "bce"])).unwrap_err();
+        assert!(
+            e.to_string().contains("a.jsonl:1") && e.to_string().contains("bce"),
+            "{e}"
+        );
+        std::fs::write(&b, "{\"loss\":1}\nnot json\n").unwrap();
+        let e = plot_main(args(vec![b.clone()], &["loss"])).unwrap_err();
+        assert!(e.to_string().contains("b.jsonl:2"), "{e}");
+        assert!(plot_main(args(vec![a], &[])).is_err());
+    }
 }

@@ -39,6 +39,10 @@ pub struct CollectOptions {
     pub track_stride: usize,
     /// Recognition questions every `vqa_stride` steps.
     pub vqa_stride: usize,
+    /// Frames a recognition question is asked over: the last `vqa_frames`
+    /// up to and including the current one, as a session's VQA sees its
+    /// history window (1: the current frame alone, the recipe of sessions 1–5).
+    pub vqa_frames: usize,
     /// Episodes simulated in parallel.
     pub jobs: usize,
     /// Who labels the tracking samples (the privileged expert always drives).
@@ -55,6 +59,7 @@ impl Default for CollectOptions {
             perturb: 0.35,
             track_stride: 1,
             vqa_stride: 10,
+            vqa_frames: 32,
             jobs: 2,
             teacher: Teacher::Expert,
         }
@@ -245,7 +250,8 @@ fn episode(
         centres.push(central(&view, cfg.camera.width as f32));
         if step.is_multiple_of(opts.vqa_stride.max(1)) {
             for (q, a) in questions(&sim, &view, &mut rng) {
-                vqa_here.push((step, vec![step], q, a));
+                let first = step + 1 - opts.vqa_frames.clamp(1, step + 1);
+                vqa_here.push((step, (first..=step).collect(), q, a));
             }
             // Identity over time: the central person now vs 2 s ago.
             if step >= 20 {
@@ -293,4 +299,38 @@ fn episode(
     }
     out.episodes = 1;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Recognition questions are asked over the history window ending at
+    /// their frame (as a session's VQA sees it); the identity question over
+    /// the frame 2 s earlier and the current one.
+    #[test]
+    fn vqa_items_see_the_window_ending_at_their_frame() {
+        let cfg = crate::config::TrackVlaConfig::preset("tiny").expect("tiny preset");
+        let opts = CollectOptions {
+            tasks: vec![Task::Stt],
+            episodes: 1,
+            max_steps: 45,
+            vqa_frames: 8,
+            ..Default::default()
+        };
+        let data = collect(&cfg.vision, cfg.pooling.fine_grid, &opts, || {}).unwrap();
+        let mut windows = 0;
+        for v in &data.vqa {
+            let last = *v.frames.last().unwrap();
+            if v.question.starts_with("Is the person in the centre") {
+                assert_eq!(v.frames, vec![last - 20, last], "{v:?}");
+                continue;
+            }
+            assert_eq!(last % opts.vqa_stride, 0, "{v:?}");
+            let want: Vec<usize> = (last + 1 - (last + 1).min(8)..=last).collect();
+            assert_eq!(v.frames, want, "{v:?}");
+            windows += usize::from(v.frames.len() == 8);
+        }
+        assert!(windows > 0, "no question saw a full window");
+    }
 }

@@ -108,6 +108,9 @@ pub struct TrainOptions {
     /// β: weight of the auxiliary plan read-out ([`PlanProbe`]); 0 trains
     /// with SPEC §1's loss alone.
     pub plan_probe: f64,
+    /// Stop after this many steps while the schedule still spans `steps`
+    /// (replays a run that a time budget stopped early); `None` runs them all.
+    pub stop_after: Option<usize>,
 }
 
 impl Default for TrainOptions {
@@ -125,6 +128,7 @@ impl Default for TrainOptions {
             t_max: 50,
             seed: 0,
             plan_probe: 0.0,
+            stop_after: None,
         }
     }
 }
@@ -503,7 +507,7 @@ pub fn train(
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
     let t0 = std::time::Instant::now();
     let mut log = Vec::new();
-    for step in 0..opts.steps {
+    for step in 0..opts.steps.min(opts.stop_after.unwrap_or(usize::MAX)) {
         if deadline.is_some_and(|d| std::time::Instant::now() >= d) {
             tracing::warn!(step, "time budget reached; stopping early");
             break;
