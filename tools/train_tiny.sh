@@ -3,8 +3,8 @@
 # Each stage is the command that was run, with `--stop-after` set to the step at
 # which its `--minutes` budget stopped it (the schedule still spans `--steps`)
 # and `--vqa-frames 1` where it was trained before recognition questions saw
-# the history window. About 2 h 20 min on 2 cores (stage 1 ≈ 25 min without
-# its unused LLM stage, then 26 + 29 + 33 min).
+# the history window. About 1 h 45 min on 2 cores (stage 1 ≈ 25 min without
+# its unused LLM stage, then 28 + 29 + 20 min).
 # Usage: tools/train_tiny.sh [OUT_DIR]   (the result is OUT_DIR/d7)
 set -euo pipefail
 out=${1:-runs/tiny}
@@ -23,7 +23,8 @@ common=(--seed 7 --teacher reactive --batch 32 --lambda 1 --plan-probe 100 --min
 # 3. d5 (session 5): d4 continued on 20 episodes per task.
 "$bin" train --out "$out/d5" "${common[@]}" --episodes 20 --tower "$out/f1" --init "$out/d4" \
   --lr 1e-3 --steps 550 --stop-after 450 --val-every 150 --loop-check 8 --vqa-frames 1
-# 4. d7 (session 6): d5 continued with its anchors, recognition questions over the history window.
+# 4. d7 (session 6): d5 continued with its anchors, recognition questions over the history window;
+#    weights/tiny is its step 200 (the best closed-loop check, OUT/best; the run went on to 300).
 "$bin" train --out "$out/d7" "${common[@]}" --episodes 20 --tower "$out/d5" --init "$out/d5" \
-  --keep-anchors --lr 5e-4 --steps 300 --stop-after STOP_D7 --val-every 100 --loop-check 8 \
+  --keep-anchors --lr 5e-4 --steps 300 --stop-after 200 --val-every 100 --loop-check 8 \
   --vqa-frames 32

@@ -319,11 +319,13 @@ fn plot_series(
     Ok(())
 }
 
-/// Plots four series of a log, taken from each row by `f`, in black, red,
-/// blue and green.
+/// Colours of the first to fourth curve of a plot: black, red, blue, green.
+const CURVE_COLOURS: [[u8; 3]; 4] = [[0, 0, 0], [200, 30, 30], [30, 30, 200], [30, 150, 30]];
+
+/// Plots four series of a log, taken from each row by `f`, in
+/// [`CURVE_COLOURS`].
 fn plot_rows<R>(rows: &[R], f: [fn(&R) -> f32; 4], path: &std::path::Path) -> anyhow::Result<()> {
-    const COLOURS: [[u8; 3]; 4] = [[0, 0, 0], [200, 30, 30], [30, 30, 200], [30, 150, 30]];
-    let series: Vec<([u8; 3], Vec<f32>)> = COLOURS
+    let series: Vec<([u8; 3], Vec<f32>)> = CURVE_COLOURS
         .iter()
         .zip(f)
         .map(|(c, f)| (*c, rows.iter().map(f).collect()))
@@ -366,13 +368,12 @@ pub struct PlotArgs {
 /// Redraws a loss-curve PNG (as `loss.png`; dashed lines where logs meet) from logs, e.g. for a chain of
 /// runs or one stopped before it wrote its own.
 pub fn plot_main(a: PlotArgs) -> anyhow::Result<()> {
-    const COLOURS: [[u8; 3]; 4] = [[0, 0, 0], [200, 30, 30], [30, 30, 200], [30, 150, 30]];
     anyhow::ensure!(
-        !a.fields.is_empty() && a.fields.len() <= COLOURS.len(),
+        !a.fields.is_empty() && a.fields.len() <= CURVE_COLOURS.len(),
         "--fields takes one to four names, got {}",
         a.fields.len()
     );
-    let mut series: Vec<([u8; 3], Vec<f32>)> = COLOURS
+    let mut series: Vec<([u8; 3], Vec<f32>)> = CURVE_COLOURS
         .iter()
         .zip(&a.fields)
         .map(|(c, _)| (*c, Vec::new()))
@@ -522,15 +523,17 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     cfg.llm.vocab_size = tok.get_vocab_size(true);
     cfg.llm.tie_word_embeddings = true;
     let trajs: Vec<Vec<[f32; 3]>> = data.track.iter().map(|t| t.waypoints.clone()).collect();
-    let (off, sc) = match (&a.init, a.keep_anchors) {
-        (Some(dir), true) => {
+    // `--keep-anchors`: the head's anchors and normalisation come from `--init`.
+    let keep = a.init.as_ref().filter(|_| a.keep_anchors);
+    let (off, sc) = match keep {
+        Some(dir) => {
             let c = TrackVlaConfig::from_file(&dir.join("config.json"))?;
             let h = c
                 .action_head
                 .context("--init checkpoint has no action head")?;
             (h.traj_offset, h.traj_scale)
         }
-        _ => normalisation(&trajs),
+        None => normalisation(&trajs),
     };
     let head = cfg
         .action_head
@@ -646,9 +649,9 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         .iter()
         .map(|t| t.iter().flatten().copied().collect())
         .collect();
-    let centres = match (&a.init, a.keep_anchors) {
-        (Some(dir), true) => init_anchors(&dir.join("model.safetensors"), k)?,
-        _ => kmeans::kmeans_pp(&flat, k, 50, a.seed),
+    let centres = match keep {
+        Some(dir) => init_anchors(&dir.join("model.safetensors"), k)?,
+        None => kmeans::kmeans_pp(&flat, k, 50, a.seed),
     };
     set_anchors(&model, &centres)?;
 
@@ -866,6 +869,27 @@ pub fn vqa_eval_main(a: VqaEvalArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `--keep-anchors` reads back exactly the anchors a checkpoint was
+    /// saved with, and refuses a count that does not match the config.
+    #[test]
+    fn init_anchors_round_trip_through_a_checkpoint() {
+        let cfg = TrackVlaConfig::preset("tiny").unwrap();
+        let tok = tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER).unwrap();
+        let model = load_for_training(cfg.clone(), tok, &LoadOptions::default()).unwrap();
+        let head = cfg.action_head.as_ref().unwrap();
+        let (k, nw) = (head.num_anchors, head.num_waypoints);
+        let centres: Vec<Vec<f32>> = (0..k)
+            .map(|i| (0..nw * 3).map(|j| (i * 31 + j) as f32 * 0.01).collect())
+            .collect();
+        set_anchors(&model, &centres).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        crate::model::loader::save_checkpoint(&model, PRESET_TOKENIZER, dir.path(), DType::F32)
+            .unwrap();
+        let path = dir.path().join("model.safetensors");
+        assert_eq!(init_anchors(&path, k).unwrap(), centres);
+        assert!(init_anchors(&path, k + 1).is_err());
+    }
 
     /// Joined logs make one PNG; a missing field or a non-JSON row is an
     /// error that names the file and line.
