@@ -38,7 +38,6 @@ const COLOURS: [(&str, [u8; 3], f32); 2] = [
 fn setup() -> Setup {
     let mut cfg = TrackVlaConfig::from_file(&fixtures().join("ckpt-f32/config.json")).unwrap();
     cfg.llm.tie_word_embeddings = true;
-    let colours = COLOURS;
     let corpus = [
         "Follow the person",
         "What color is the wall?",
@@ -62,7 +61,7 @@ fn setup() -> Setup {
     let mut track = Vec::new();
     let mut vqa = Vec::new();
     let mut trajs = Vec::new();
-    for (i, (name, rgb, turn)) in colours.iter().enumerate() {
+    for (i, (name, rgb, turn)) in COLOURS.iter().enumerate() {
         let mut imgs = Vec::new();
         for k in 0..4u8 {
             let c = image::Rgb([rgb[0].saturating_sub(k * 5), rgb[1], rgb[2] + k]);
@@ -150,7 +149,6 @@ fn training_learns_a_colour_conditioned_policy_and_answer() {
         track,
         vqa,
     } = setup();
-    let colours = COLOURS;
     let opts = TrainOptions {
         steps: 800,
         batch_track: 4,
@@ -188,7 +186,7 @@ fn training_learns_a_colour_conditioned_policy_and_answer() {
     )
     .unwrap();
     let m = load_model(dir.path().to_str().unwrap(), &LoadOptions::default()).unwrap();
-    for (name, rgb, turn) in colours {
+    for (name, rgb, turn) in COLOURS {
         let imgs: Vec<_> = (0..3)
             .map(|_| image::RgbImage::from_pixel(32, 24, image::Rgb(rgb)))
             .collect();

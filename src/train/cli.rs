@@ -16,7 +16,7 @@ use crate::sim::episode::Task;
 use crate::sim::people::NamedColor;
 use crate::train::data::{collect, encode_frames, CollectOptions, Teacher};
 use crate::train::pretrain::{cell_targets, copy_tower, pretrain_tower, PretrainOptions};
-use crate::train::{kmeans, set_anchors, train, validate, vocab, TrainOptions};
+use crate::train::{kmeans, load_anchors, set_anchors, train, validate, vocab, TrainOptions};
 
 /// A progress bar over `n` items of a `stage`.
 fn progress(n: usize, stage: &str, unit: &str) -> indicatif::ProgressBar {
@@ -333,23 +333,6 @@ fn plot_rows<R>(rows: &[R], f: [fn(&R) -> f32; 4], path: &std::path::Path) -> an
     plot_series(&series, &[], path)
 }
 
-/// The `k` anchors stored in a checkpoint, one flat (x, y, θ)… row each.
-fn init_anchors(path: &std::path::Path, k: usize) -> anyhow::Result<Vec<Vec<f32>>> {
-    let tensors = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
-        .with_context(|| format!("reading {}", path.display()))?;
-    let t = tensors
-        .get("model.action_head.anchors")
-        .with_context(|| format!("{} has no model.action_head.anchors", path.display()))?;
-    let rows: Vec<Vec<f32>> = t.to_dtype(DType::F32)?.flatten_from(1)?.to_vec2()?;
-    anyhow::ensure!(
-        rows.len() == k,
-        "{} has {} anchors, the config {k}",
-        path.display(),
-        rows.len()
-    );
-    Ok(rows)
-}
-
 /// Flags of `trackvla plot`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct PlotArgs {
@@ -645,15 +628,16 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         r2_ceiling,
         "nearest person's bearing from the mean fine token (R² held-out, in-sample)"
     );
-    let flat: Vec<Vec<f32>> = trajs
-        .iter()
-        .map(|t| t.iter().flatten().copied().collect())
-        .collect();
-    let centres = match keep {
-        Some(dir) => init_anchors(&dir.join("model.safetensors"), k)?,
-        None => kmeans::kmeans_pp(&flat, k, 50, a.seed),
-    };
-    set_anchors(&model, &centres)?;
+    match keep {
+        Some(dir) => load_anchors(&model, &dir.join("model.safetensors"))?,
+        None => {
+            let flat: Vec<Vec<f32>> = trajs
+                .iter()
+                .map(|t| t.iter().flatten().copied().collect())
+                .collect();
+            set_anchors(&model, &kmeans::kmeans_pp(&flat, k, 50, a.seed))?;
+        }
+    }
 
     // Optimisation.
     let topts = TrainOptions {
@@ -873,10 +857,13 @@ mod tests {
     /// `--keep-anchors` reads back exactly the anchors a checkpoint was
     /// saved with, and refuses a count that does not match the config.
     #[test]
-    fn init_anchors_round_trip_through_a_checkpoint() {
+    fn load_anchors_round_trip_through_a_checkpoint() {
         let cfg = TrackVlaConfig::preset("tiny").unwrap();
-        let tok = tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER).unwrap();
-        let model = load_for_training(cfg.clone(), tok, &LoadOptions::default()).unwrap();
+        let model_with = |cfg: TrackVlaConfig| {
+            let tok = tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER).unwrap();
+            load_for_training(cfg, tok, &LoadOptions::default()).unwrap()
+        };
+        let model = model_with(cfg.clone());
         let head = cfg.action_head.as_ref().unwrap();
         let (k, nw) = (head.num_anchors, head.num_waypoints);
         let centres: Vec<Vec<f32>> = (0..k)
@@ -887,8 +874,18 @@ mod tests {
         crate::model::loader::save_checkpoint(&model, PRESET_TOKENIZER, dir.path(), DType::F32)
             .unwrap();
         let path = dir.path().join("model.safetensors");
-        assert_eq!(init_anchors(&path, k).unwrap(), centres);
-        assert!(init_anchors(&path, k + 1).is_err());
+        let fresh = model_with(cfg.clone());
+        load_anchors(&fresh, &path).unwrap();
+        let anchors = |m: &crate::model::TrackVla| -> Vec<Vec<f32>> {
+            let map = m.var_map().unwrap();
+            let data = map.data().lock().unwrap();
+            let v = data.get("model.action_head.anchors").unwrap();
+            v.as_tensor().flatten_from(1).unwrap().to_vec2().unwrap()
+        };
+        assert_eq!(anchors(&fresh), centres);
+        let mut more = cfg;
+        more.action_head.as_mut().unwrap().num_anchors = k + 1;
+        assert!(load_anchors(&model_with(more), &path).is_err());
     }
 
     /// Joined logs make one PNG; a missing field or a non-JSON row is an

@@ -444,6 +444,21 @@ pub fn set_anchors(model: &TrackVla, centres: &[Vec<f32>]) -> Result<()> {
         return Err(Error::Invalid(format!("need {m} anchors of {nw}x3 values")));
     }
     let flat: Vec<f32> = centres.iter().flatten().copied().collect();
+    let (_, var) = anchors_var(model)?;
+    let t = Tensor::from_vec(flat, (m, nw, 3), model.device())?.to_dtype(var.dtype())?;
+    var.set(&t)?;
+    Ok(())
+}
+
+/// Sets the anchors from a checkpoint file (`trackvla train --keep-anchors`):
+/// the tensor of the same name and shape, else an error.
+pub fn load_anchors(model: &TrackVla, file: &std::path::Path) -> Result<()> {
+    pretrain::load_vars(file, &[anchors_var(model)?], true).map(|_| ())
+}
+
+/// The action head's anchors variable, with its checkpoint name.
+fn anchors_var(model: &TrackVla) -> Result<(String, Var)> {
+    const NAME: &str = "model.action_head.anchors";
     let map = model
         .var_map()
         .ok_or_else(|| Error::Invalid("anchors can be set only on variables".into()))?;
@@ -452,11 +467,9 @@ pub fn set_anchors(model: &TrackVla, centres: &[Vec<f32>]) -> Result<()> {
         .lock()
         .map_err(|_| Error::Invalid("variable map poisoned".into()))?;
     let var = data
-        .get("model.action_head.anchors")
+        .get(NAME)
         .ok_or_else(|| Error::Invalid("the model has no anchors variable".into()))?;
-    let t = Tensor::from_vec(flat, (m, nw, 3), model.device())?.to_dtype(var.dtype())?;
-    var.set(&t)?;
-    Ok(())
+    Ok((NAME.to_string(), var.clone()))
 }
 
 /// One logged step.
