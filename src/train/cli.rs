@@ -14,7 +14,7 @@ use crate::config::TrackVlaConfig;
 use crate::model::loader::{load_for_training, LoadOptions, PRESET_TOKENIZER};
 use crate::sim::episode::Task;
 use crate::sim::people::NamedColor;
-use crate::train::data::{collect, encode_frames, CollectOptions, Teacher};
+use crate::train::data::{collect, encode_frames, CollectOptions, Student, Teacher};
 use crate::train::pretrain::{cell_targets, copy_tower, pretrain_tower, PretrainOptions};
 use crate::train::{kmeans, load_anchors, set_anchors, train, validate, vocab, TrainOptions};
 
@@ -136,6 +136,18 @@ pub struct TrainArgs {
     /// the best mean tracking rate is kept in `OUT/best` (0: off).
     #[arg(long, default_value_t = 0)]
     pub loop_check: usize,
+    /// DAgger: this checkpoint drives `--dagger-episodes` more episodes per
+    /// task (their own seeds), handing blocks of steps to the expert at rate
+    /// `--dagger-beta`; every state it reaches is labelled by `--teacher`
+    /// and added to the expert episodes' samples.
+    #[arg(long)]
+    pub dagger: Option<PathBuf>,
+    /// Student-driven episodes per task (with `--dagger`).
+    #[arg(long, default_value_t = 20)]
+    pub dagger_episodes: usize,
+    /// β: probability that the expert drives a 10-step block of a DAgger episode.
+    #[arg(long, default_value_t = 0.3)]
+    pub dagger_beta: f32,
     /// Episode seed of the closed-loop check (disjoint from training and
     /// from the evaluation's seed 1000).
     #[arg(long, default_value_t = 4242)]
@@ -424,8 +436,42 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let bar = progress(a.episodes * a.tasks.len(), "collect", "episodes");
-    let data = collect(&cfg.vision, grid, &copts, || bar.inc(1))?;
+    let mut data = collect(&cfg.vision, grid, &copts, || bar.inc(1))?;
     bar.finish();
+    if let Some(dir) = &a.dagger {
+        let student = std::sync::Arc::new(crate::model::loader::load_model(
+            &dir.to_string_lossy(),
+            &LoadOptions::default(),
+        )?);
+        anyhow::ensure!(
+            student.config.vision.image_size == cfg.vision.image_size,
+            "--dagger {}: its frames are {} px, this config's {}",
+            dir.display(),
+            student.config.vision.image_size,
+            cfg.vision.image_size
+        );
+        let dopts = CollectOptions {
+            episodes: a.dagger_episodes,
+            seed: a.seed ^ 0xDA66_0000_0000,
+            student: Some(Student {
+                model: student,
+                beta: a.dagger_beta,
+                block: 10,
+            }),
+            ..copts.clone()
+        };
+        let bar = progress(a.dagger_episodes * a.tasks.len(), "dagger", "episodes");
+        let d = collect(&cfg.vision, grid, &dopts, || bar.inc(1))?;
+        bar.finish();
+        tracing::info!(
+            frames = d.crops.len(),
+            track = d.track.len(),
+            student_steps = d.student_steps,
+            student_final_err_m = d.student_err_sum / d.student_steps.max(1) as f64,
+            "DAgger episodes (the student's last waypoint vs the label's, on the steps it drove)"
+        );
+        data.append(d);
+    }
     // Held-out episodes (another seed) for the offline check at the end.
     let vopts = CollectOptions {
         episodes: a.val_episodes,

@@ -1,7 +1,8 @@
 //! Training data from the simulator: expert episodes with DART-style noise
 //! injection (the executed plan is the expert's rotated by a slowly varying
 //! random angle, so the model also sees off-course states; the label is
-//! always the clean expert plan for the state actually reached), every frame
+//! always the clean teacher plan for the state actually reached) or DAgger
+//! episodes a trained checkpoint drives (labelled the same way), every frame
 //! through the robot's JPEG path and the frozen vision tower into a
 //! [`FrameBank`], plus recognition questions answered from ground truth.
 
@@ -19,6 +20,7 @@ use crate::sim::episode::{episode_seed, EpisodeSpec, Sim, SimConfig, Task};
 use crate::sim::eval::JPEG_QUALITY;
 use crate::sim::expert::Expert;
 use crate::sim::metrics::Judge;
+use crate::sim::policy::{ModelPolicy, Observation, Policy};
 use crate::sim::render::{encode_jpeg, Renderer};
 use crate::train::pretrain::{frame_labels, FrameLabels, PersonLabel};
 use crate::train::{FrameBank, TrackItem, VqaItem};
@@ -45,8 +47,33 @@ pub struct CollectOptions {
     pub vqa_frames: usize,
     /// Episodes simulated in parallel.
     pub jobs: usize,
-    /// Who labels the tracking samples (the privileged expert always drives).
+    /// Who labels the tracking samples.
     pub teacher: Teacher,
+    /// DAgger: a trained checkpoint drives the episodes instead of the
+    /// privileged expert (whose blocks of steps it hands over at rate β), so
+    /// the samples are the states the student itself reaches, each labelled
+    /// by the teacher from there. `None`: the expert drives (with DART noise).
+    pub student: Option<Student>,
+}
+
+/// The driver of DAgger episodes: a checkpoint fed as `trackvla eval` feeds it.
+#[derive(Clone)]
+pub struct Student {
+    pub model: std::sync::Arc<TrackVla>,
+    /// β: the probability that the privileged expert (DART-perturbed) drives
+    /// a block instead, so episodes also reach the later parts of a route.
+    pub beta: f32,
+    /// Steps per block of one driver.
+    pub block: usize,
+}
+
+impl std::fmt::Debug for Student {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Student")
+            .field("beta", &self.beta)
+            .field("block", &self.block)
+            .finish_non_exhaustive()
+    }
 }
 
 impl Default for CollectOptions {
@@ -62,6 +89,7 @@ impl Default for CollectOptions {
             vqa_frames: 32,
             jobs: 2,
             teacher: Teacher::Expert,
+            student: None,
         }
     }
 }
@@ -91,6 +119,33 @@ pub struct Collected {
     pub vqa: Vec<VqaItem>,
     pub texts: BTreeSet<String>,
     pub episodes: usize,
+    /// DAgger: steps the student drove.
+    pub student_steps: usize,
+    /// DAgger: sum over those steps of the distance (m) between the student's
+    /// last waypoint and the label's.
+    pub student_err_sum: f64,
+}
+
+impl Collected {
+    /// Appends `p`, renumbering its frame ids after the frames already here.
+    pub fn append(&mut self, p: Collected) {
+        let off = self.crops.len();
+        self.crops.extend(p.crops);
+        self.labels.extend(p.labels);
+        self.track.extend(p.track.into_iter().map(|mut t| {
+            t.history.iter_mut().for_each(|i| *i += off);
+            t.current += off;
+            t
+        }));
+        self.vqa.extend(p.vqa.into_iter().map(|mut v| {
+            v.frames.iter_mut().for_each(|i| *i += off);
+            v
+        }));
+        self.texts.extend(p.texts);
+        self.episodes += p.episodes;
+        self.student_steps += p.student_steps;
+        self.student_err_sum += p.student_err_sum;
+    }
 }
 
 fn sim_err(e: crate::sim::SimError) -> Error {
@@ -170,26 +225,12 @@ pub fn collect(
     });
     let mut out = Collected::default();
     for p in parts {
-        let p = p.ok_or_else(|| Error::Invalid("a collection worker stopped".into()))??;
-        let off = out.crops.len();
-        out.crops.extend(p.crops);
-        out.labels.extend(p.labels);
-        out.track.extend(p.track.into_iter().map(|mut t| {
-            t.history.iter_mut().for_each(|i| *i += off);
-            t.current += off;
-            t
-        }));
-        out.vqa.extend(p.vqa.into_iter().map(|mut v| {
-            v.frames.iter_mut().for_each(|i| *i += off);
-            v
-        }));
-        out.texts.extend(p.texts);
-        out.episodes += p.episodes;
+        out.append(p.ok_or_else(|| Error::Invalid("a collection worker stopped".into()))??);
     }
     Ok(out)
 }
 
-/// One expert episode of `task` (frame ids local to it).
+/// One episode of `task`, driven by the expert or the student (frame ids local to it).
 fn episode(
     task: Task,
     seed: u64,
@@ -217,6 +258,17 @@ fn episode(
         Teacher::Camera => Some(Expert::camera()),
         Teacher::Reactive => Some(Expert::reactive()),
     };
+    let mut driver = match &opts.student {
+        Some(s) => {
+            let mut p = ModelPolicy::new(s.model.clone());
+            p.reset(&instruction, seed).map_err(sim_err)?;
+            Some((p, s))
+        }
+        None => None,
+    };
+    // Its own generator, so β = 1 replays the expert episode exactly.
+    let mut block_rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xB10C);
+    let mut expert_drives = true;
     let mut judge = Judge::new(cfg.max_steps);
     let mut labels = Vec::new();
     let mut centres: Vec<Option<usize>> = Vec::new();
@@ -242,10 +294,26 @@ fn episode(
             &people,
         ));
         let wps = expert.act(&sim);
-        match teacher.as_mut() {
-            Some(t) => labels.push(t.act(&sim)),
-            None => labels.push(wps.clone()),
-        }
+        let label = match teacher.as_mut() {
+            Some(t) => t.act(&sim),
+            None => wps.clone(),
+        };
+        // The student sees every frame (its history window), drives or not.
+        let student = match driver.as_mut() {
+            Some((p, s)) => {
+                let obs = Observation {
+                    step,
+                    jpeg: Some(&jpeg),
+                    sim: &sim,
+                };
+                if step.is_multiple_of(s.block.max(1)) {
+                    expert_drives = block_rng.random::<f32>() < s.beta;
+                }
+                Some(p.act(&obs).map_err(sim_err)?)
+            }
+            None => None,
+        };
+        labels.push(label);
         let view = in_view(&sim);
         centres.push(central(&view, cfg.camera.width as f32));
         if step.is_multiple_of(opts.vqa_stride.max(1)) {
@@ -267,10 +335,16 @@ fn episode(
             }
         }
         delta = 0.9 * delta + normal.sample(&mut rng);
-        let exec = if sigma > 0.0 {
-            rotate(&wps, delta)
-        } else {
-            wps
+        let exec = match student {
+            Some(own) if !expert_drives => {
+                if let (Some(a), Some(b)) = (own.last(), labels.last().and_then(|l| l.last())) {
+                    out.student_err_sum += f64::from((a[0] - b[0]).hypot(a[1] - b[1]));
+                }
+                out.student_steps += 1;
+                own
+            }
+            _ if sigma > 0.0 => rotate(&wps, delta),
+            _ => wps,
         };
         let obs = sim.apply(&exec);
         if judge.push(obs).is_some() {
@@ -332,5 +406,53 @@ mod tests {
             windows += usize::from(v.frames.len() == 8);
         }
         assert!(windows > 0, "no question saw a full window");
+    }
+
+    /// DAgger: with β = 0 the student drives every step and the samples are
+    /// the states it reached (not the expert's); with β = 1 the expert
+    /// drives every block and the episode is the expert-only one, sample for sample.
+    #[test]
+    fn dagger_episodes_are_driven_by_the_student_at_rate_one_minus_beta() {
+        let cfg = crate::config::TrackVlaConfig::preset("tiny").expect("tiny preset");
+        let model = std::sync::Arc::new(
+            crate::model::loader::load_model("tiny", &Default::default()).expect("random tiny"),
+        );
+        let base = CollectOptions {
+            tasks: vec![Task::Stt],
+            episodes: 1,
+            max_steps: 30,
+            teacher: Teacher::Reactive,
+            ..Default::default()
+        };
+        let run = |beta: Option<f32>| {
+            let opts = CollectOptions {
+                student: beta.map(|beta| Student {
+                    model: model.clone(),
+                    beta,
+                    block: 10,
+                }),
+                ..base.clone()
+            };
+            collect(&cfg.vision, cfg.pooling.fine_grid, &opts, || {}).unwrap()
+        };
+        let expert = run(None);
+        let replay = run(Some(1.0));
+        let student = run(Some(0.0));
+        assert_eq!(expert.student_steps, 0);
+        assert_eq!(replay.student_steps, 0);
+        let wps = |c: &Collected| -> Vec<Vec<[f32; 3]>> {
+            c.track.iter().map(|t| t.waypoints.clone()).collect()
+        };
+        assert_eq!(wps(&replay), wps(&expert));
+        assert_eq!(replay.crops, expert.crops);
+        assert_eq!(student.student_steps, student.track.len());
+        assert!(student.student_err_sum > 0.0);
+        assert_ne!(
+            student.crops, expert.crops,
+            "the student's states are the expert's"
+        );
+        // Labels still come from the teacher: the first frame is the same
+        // state, so its label is the expert episode's.
+        assert_eq!(student.track[0].waypoints, expert.track[0].waypoints);
     }
 }
