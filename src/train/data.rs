@@ -410,7 +410,8 @@ mod tests {
 
     /// DAgger: with β = 0 the student drives every step and the samples are
     /// the states it reached (not the expert's); with β = 1 the expert
-    /// drives every block and the episode is the expert-only one, sample for sample.
+    /// drives every block and the episode is the expert-only one, sample for
+    /// sample; a second student run repeats the first.
     #[test]
     fn dagger_episodes_are_driven_by_the_student_at_rate_one_minus_beta() {
         let cfg = crate::config::TrackVlaConfig::preset("tiny").expect("tiny preset");
