@@ -3,9 +3,9 @@
 # Each stage is the command that was run, with `--stop-after` set to the step at
 # which its `--minutes` budget stopped it (the schedule still spans `--steps`)
 # and `--vqa-frames 1` where it was trained before recognition questions saw
-# the history window. About 1 h 45 min on 2 cores (stage 1 ≈ 25 min without
-# its unused LLM stage, then 28 + 29 + 20 min).
-# Usage: tools/train_tiny.sh [OUT_DIR]   (the result is OUT_DIR/d7)
+# the history window. About 2 h 35 min on 2 cores (stage 1 ≈ 25 min without
+# its unused LLM stage, then 28 + 29 + 20 + 48 min).
+# Usage: tools/train_tiny.sh [OUT_DIR]   (the result is OUT_DIR/e1)
 set -euo pipefail
 out=${1:-runs/tiny}
 bin=${TRACKVLA_BIN:-target/release/trackvla}
@@ -24,7 +24,12 @@ common=(--seed 7 --teacher reactive --batch 32 --lambda 1 --plan-probe 100 --min
 "$bin" train --out "$out/d5" "${common[@]}" --episodes 20 --tower "$out/f1" --init "$out/d4" \
   --lr 1e-3 --steps 550 --stop-after 450 --val-every 150 --loop-check 8 --vqa-frames 1
 # 4. d7 (session 6): d5 continued with its anchors, recognition questions over the history window;
-#    weights/tiny is its step 200 (the best closed-loop check, OUT/best; the run went on to 300).
+#    session 6's weights/tiny was its step 200 (its best closed-loop check; the run went on to 300).
 "$bin" train --out "$out/d7" "${common[@]}" --episodes 20 --tower "$out/d5" --init "$out/d5" \
   --keep-anchors --lr 5e-4 --steps 300 --stop-after 200 --val-every 100 --loop-check 8 \
   --vqa-frames 32
+# 5. e1 (session 7): DAgger — d7 drives 20 more episodes per task (the expert takes 10-step
+#    blocks at rate 0.3), the reactive teacher labels every state; weights/tiny is its step 450.
+"$bin" train --out "$out/e1" "${common[@]}" --episodes 20 --tower "$out/d7" --init "$out/d7" \
+  --keep-anchors --dagger "$out/d7" --dagger-episodes 20 --dagger-beta 0.3 --lr 5e-4 \
+  --steps 450 --val-every 150 --loop-check 8 --vqa-frames 32

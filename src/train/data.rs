@@ -175,7 +175,7 @@ pub fn encode_frames(
     Ok(bank)
 }
 
-/// Runs the expert episodes on `opts.jobs` threads (merged in a fixed order,
+/// Runs the episodes (expert- or student-driven) on `opts.jobs` threads (merged in a fixed order,
 /// so the result does not depend on the thread count); `on_episode` ticks a
 /// progress bar. `grid` is the fine-token grid side the frame labels are made for.
 pub fn collect(
