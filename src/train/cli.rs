@@ -136,13 +136,14 @@ pub struct TrainArgs {
     /// the best mean tracking rate is kept in `OUT/best` (0: off).
     #[arg(long, default_value_t = 0)]
     pub loop_check: usize,
-    /// DAgger: this checkpoint drives `--dagger-episodes` more episodes per
-    /// task (their own seeds), handing blocks of steps to the expert at rate
-    /// `--dagger-beta`; every state it reaches is labelled by `--teacher`
-    /// and added to the expert episodes' samples.
-    #[arg(long)]
-    pub dagger: Option<PathBuf>,
-    /// Student-driven episodes per task (with `--dagger`).
+    /// DAgger: each of these checkpoints (comma-separated: the iterations so
+    /// far, whose samples DAgger aggregates) drives `--dagger-episodes` more
+    /// episodes per task (seeds of its own), handing blocks of steps to the
+    /// expert at rate `--dagger-beta`; every state reached is labelled by
+    /// `--teacher` and added to the expert episodes' samples.
+    #[arg(long, value_delimiter = ',')]
+    pub dagger: Vec<PathBuf>,
+    /// Student-driven episodes per task and checkpoint (with `--dagger`).
     #[arg(long, default_value_t = 20)]
     pub dagger_episodes: usize,
     /// β: probability that the expert drives a 10-step block of a DAgger episode.
@@ -438,7 +439,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let bar = progress(a.episodes * a.tasks.len(), "collect", "episodes");
     let mut data = collect(&cfg.vision, grid, &copts, || bar.inc(1))?;
     bar.finish();
-    if let Some(dir) = &a.dagger {
+    for (k, dir) in a.dagger.iter().enumerate() {
         let student = std::sync::Arc::new(crate::model::loader::load_model(
             &dir.to_string_lossy(),
             &LoadOptions::default(),
@@ -452,7 +453,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         );
         let dopts = CollectOptions {
             episodes: a.dagger_episodes,
-            seed: a.seed ^ 0xDA66_0000_0000,
+            seed: a.seed ^ 0xDA66_0000_0000 ^ ((k as u64) << 24),
             student: Some(Student {
                 model: student,
                 beta: a.dagger_beta,
@@ -464,6 +465,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         let d = collect(&cfg.vision, grid, &dopts, || bar.inc(1))?;
         bar.finish();
         tracing::info!(
+            from = %dir.display(),
             frames = d.crops.len(),
             track = d.track.len(),
             student_steps = d.student_steps,
