@@ -313,7 +313,6 @@ fn episode(
             }
             None => None,
         };
-        labels.push(label);
         let view = in_view(&sim);
         centres.push(central(&view, cfg.camera.width as f32));
         if step.is_multiple_of(opts.vqa_stride.max(1)) {
@@ -337,7 +336,7 @@ fn episode(
         delta = 0.9 * delta + normal.sample(&mut rng);
         let exec = match student {
             Some(own) if !expert_drives => {
-                if let (Some(a), Some(b)) = (own.last(), labels.last().and_then(|l| l.last())) {
+                if let (Some(a), Some(b)) = (own.last(), label.last()) {
                     out.student_err_sum += f64::from((a[0] - b[0]).hypot(a[1] - b[1]));
                 }
                 out.student_steps += 1;
@@ -346,6 +345,7 @@ fn episode(
             _ if sigma > 0.0 => rotate(&wps, delta),
             _ => wps,
         };
+        labels.push(label);
         let obs = sim.apply(&exec);
         if judge.push(obs).is_some() {
             break;
