@@ -3,10 +3,11 @@
 //! optimiser never trained on, and the same checkpoint answering through the
 //! server (tracking and VQA). These fail if the shipped model stops tracking.
 //! The thresholds come from measurement (weights/tiny/REPORT.md): on these 10
-//! episodes the shipped model (session 7's e1) scores SR 0.20, TR 0.716,
-//! standing still SR 0.10, TR 0.247, session 6's model SR 0.30, TR 0.533 (so
-//! TR must stay above stand-still + 0.3: a fall back to session 6's level
-//! fails), and the seeded random checkpoint SR 0.00, TR 0.16. Seed 4242 is
+//! episodes the shipped model (session 8's k1) scores SR 0.30, TR 0.696
+//! (session 7's e1: SR 0.20, TR 0.716), standing still SR 0.10, TR 0.247,
+//! session 6's model SR 0.30, TR 0.533 (so TR must stay above stand-still +
+//! 0.3: a fall back to session 6's level fails), and the seeded random
+//! checkpoint SR 0.00, TR 0.16. Seed 4242 is
 //! also the training's closed-loop check that picked the checkpoint, so these
 //! episodes flatter it; the report's table uses unseen seeds. Issue 5's
 //! targets (SR ≥ 80 % on STT) are not reached yet.

@@ -3,9 +3,9 @@
 # Each stage is the command that was run, with `--stop-after` set to the step at
 # which its `--minutes` budget stopped it (the schedule still spans `--steps`)
 # and `--vqa-frames 1` where it was trained before recognition questions saw
-# the history window. About 2 h 35 min on 2 cores (stage 1 ≈ 25 min without
-# its unused LLM stage, then 28 + 29 + 20 + 48 min).
-# Usage: tools/train_tiny.sh [OUT_DIR]   (the result is OUT_DIR/e1)
+# the history window. About 3 h 15 min on 2 cores (stage 1 ≈ 25 min without
+# its unused LLM stage, then 28 + 29 + 20 + 48 + ≈ 38 min).
+# Usage: tools/train_tiny.sh [OUT_DIR]   (the result is OUT_DIR/k1)
 set -euo pipefail
 out=${1:-runs/tiny}
 bin=${TRACKVLA_BIN:-target/release/trackvla}
@@ -33,3 +33,10 @@ common=(--seed 7 --teacher reactive --batch 32 --lambda 1 --plan-probe 100 --min
 "$bin" train --out "$out/e1" "${common[@]}" --episodes 20 --tower "$out/d7" --init "$out/d7" \
   --keep-anchors --dagger "$out/d7" --dagger-episodes 20 --dagger-beta 0.3 --lr 5e-4 \
   --steps 450 --val-every 150 --loop-check 8 --vqa-frames 32
+# 6. k1 (session 8): DAgger's second iteration, aggregated — d7 drives the same episodes as in e1
+#    (same seeds: the same 8,179 samples), e1 drives 20 more per task on seeds of its own; e1
+#    continued on the union; weights/tiny is its step 200 (its best closed-loop check; the run
+#    went on to 600).
+"$bin" train --out "$out/k1" "${common[@]}" --episodes 20 --tower "$out/e1" --init "$out/e1" \
+  --keep-anchors --dagger "$out/d7,$out/e1" --dagger-episodes 20 --dagger-beta 0.3 --lr 5e-4 \
+  --steps 600 --stop-after 200 --val-every 200 --loop-check 8 --vqa-frames 32
