@@ -125,9 +125,9 @@ fn shipped_model_answers_through_the_server() {
         let end_x = wps[9][0].as_f64().unwrap();
         assert!(end_x > 0.2 && end_x < 4.0, "last waypoint x {end_x}");
         // The simulator's recognition questions about this view, answered by
-        // the server from the session's frames. The model answers 66.9 % of
+        // the server from the session's frames. The model answers 67.9 % of
         // held-out questions over such windows (REPORT.md) and 4 of these 4
-        // (session 6's model 3); at least half must be right.
+        // (session 7's model 4, session 6's 3); at least half must be right.
         let qs = questions(
             &sim,
             &in_view(&sim),
