@@ -3,7 +3,7 @@
 # Each stage is the command that was run, with `--stop-after` set to the step at
 # which its `--minutes` budget stopped it (the schedule still spans `--steps`)
 # and `--vqa-frames 1` where it was trained before recognition questions saw
-# the history window. About 3 h 15 min on 2 cores (stage 1 ≈ 25 min without
+# the history window. About 3 h 10 min on 2 cores (stage 1 ≈ 25 min without
 # its unused LLM stage, then 28 + 29 + 20 + 48 + ≈ 38 min).
 # Usage: tools/train_tiny.sh [OUT_DIR]   (the result is OUT_DIR/k1)
 set -euo pipefail
