@@ -227,6 +227,29 @@ fn camera_expert_tracks_below_the_privileged_one() {
     );
 }
 
+/// Dead reckoning an unseen target from its last seen velocity (what the
+/// history frames show) recovers most of what losing sight costs the
+/// reactive teacher: on 100 STT episodes of seed 1000 it measured SR 0.94
+/// against 0.65, on 30 of seed 2024 0.97 against 0.63.
+#[test]
+fn anticipating_expert_recovers_what_losing_sight_costs() {
+    use trackvla::sim::expert::Expert;
+    let ant = run(Task::Stt, 30, 300, &|| {
+        Box::new(ExpertPolicy(Expert::anticipating()))
+    });
+    let re = run(Task::Stt, 30, 300, &|| {
+        Box::new(ExpertPolicy(Expert::reactive()))
+    });
+    let sa = Summary::of(&ant.iter().map(|r| r.metrics).collect::<Vec<_>>());
+    let sr = Summary::of(&re.iter().map(|r| r.metrics).collect::<Vec<_>>());
+    eprintln!("anticipating {sa:?}, reactive {sr:?}");
+    assert!(sa.sr >= 0.85, "anticipating expert {sa:?}");
+    assert!(
+        sa.sr >= sr.sr + 0.15,
+        "anticipating {sa:?} vs reactive {sr:?}"
+    );
+}
+
 #[test]
 fn eval_does_not_depend_on_jobs() {
     let cfg = SimConfig {

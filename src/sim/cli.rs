@@ -35,6 +35,9 @@ pub enum PolicyKind {
     ExpertCamera,
     /// The camera-limited expert without extrapolation: heads for the last sighting.
     ExpertReactive,
+    /// The reactive expert that dead-reckons an unseen target from its last
+    /// seen velocity (for at most 3 s, never through a wall).
+    ExpertAnticipating,
     /// Colour detector + visual servoing, from pixels only.
     Baseline,
     /// Never moves.
@@ -161,6 +164,7 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         (PolicyKind::Expert, _) => "expert",
         (PolicyKind::ExpertCamera, _) => "expert-camera",
         (PolicyKind::ExpertReactive, _) => "expert-reactive",
+        (PolicyKind::ExpertAnticipating, _) => "expert-anticipating",
         (PolicyKind::Baseline, _) => "baseline",
         (PolicyKind::Standstill, _) => "standstill",
     };
@@ -182,6 +186,7 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
             PolicyKind::Expert => Box::new(ExpertPolicy::default()),
             PolicyKind::ExpertCamera => Box::new(ExpertPolicy(Expert::camera())),
             PolicyKind::ExpertReactive => Box::new(ExpertPolicy(Expert::reactive())),
+            PolicyKind::ExpertAnticipating => Box::new(ExpertPolicy(Expert::anticipating())),
             PolicyKind::Baseline => Box::new(BaselinePolicy::default()),
             PolicyKind::Standstill => Box::new(StandStill),
             PolicyKind::Model => match (&server, &model) {

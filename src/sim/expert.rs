@@ -15,6 +15,9 @@ use crate::control::{wrap_angle, Pose2};
 /// Distance the expert keeps to the target, metres.
 pub const FOLLOW_DIST: f32 = 1.7;
 
+/// Longest dead reckoning of an unseen target ([`Expert::anticipate`]), seconds.
+pub const ANTICIPATE_S: f32 = 3.0;
+
 /// The expert's state: the target's trail and the robot's progress along it.
 #[derive(Debug, Clone)]
 pub struct Expert {
@@ -30,6 +33,10 @@ pub struct Expert {
     /// Extrapolate the target's motion over the plan (its velocity); off, the
     /// plan heads for where the target is (was last seen) now: a purely reactive teacher.
     pub predict: bool,
+    /// Camera-limited: while the target is out of sight, assume it kept the
+    /// velocity it had when last seen (for at most [`ANTICIPATE_S`], never
+    /// through a wall): what the history frames show of where it was going.
+    pub anticipate: bool,
     trail: Vec<[f32; 2]>,
     /// Arc length (m) at each trail point.
     arc: Vec<f32>,
@@ -46,6 +53,7 @@ impl Default for Expert {
             v_back: 0.5,
             camera_only: false,
             predict: true,
+            anticipate: false,
             trail: Vec::new(),
             arc: Vec::new(),
             progress: 0,
@@ -71,6 +79,14 @@ impl Expert {
         }
     }
 
+    /// The reactive expert that dead-reckons an unseen target ([`Expert::anticipate`]).
+    pub fn anticipating() -> Self {
+        Self {
+            anticipate: true,
+            ..Self::reactive()
+        }
+    }
+
     /// Forgets the trail (new episode).
     pub fn reset(&mut self) {
         self.trail.clear();
@@ -81,13 +97,13 @@ impl Expert {
 
     /// The camera-limited expert's (position, velocity) of the target: its
     /// last sighting and the mean velocity over the sightings of the last 0.5 s.
-    fn sighted(&mut self, sim: &Sim) -> ([f32; 2], [f32; 2]) {
+    fn sighted(&mut self, sim: &Sim) -> ([f32; 2], [f32; 2], f32, [f32; 2]) {
         let t = sim.target();
         if sim.faces(0) && dist([sim.robot.x, sim.robot.y], t.pos) < 8.0 {
             self.seen.push((sim.step, t.pos));
         }
         let Some(&(last_step, last)) = self.seen.last() else {
-            return (t.pos, [0.0; 2]);
+            return (t.pos, [0.0; 2], 0.0, [0.0; 2]);
         };
         let window = (0.5 / sim.cfg.step_dt).round().max(1.0) as usize;
         let first = self
@@ -98,12 +114,31 @@ impl Expert {
             .unwrap_or((last_step, last));
         let span = (last_step - first.0) as f32 * sim.cfg.step_dt;
         let stale = sim.step.saturating_sub(last_step) as f32 * sim.cfg.step_dt;
-        let vel = if span > 0.0 && stale < 0.5 {
+        let seen_vel = if span > 0.0 {
             [(last[0] - first.1[0]) / span, (last[1] - first.1[1]) / span]
         } else {
             [0.0; 2]
         };
-        (last, vel)
+        let vel = if stale < 0.5 { seen_vel } else { [0.0; 2] };
+        (last, vel, stale, seen_vel)
+    }
+
+    /// Where an unseen target would be had it kept `vel` for `stale` seconds
+    /// after its last sighting `last` (at most [`ANTICIPATE_S`]), stopped
+    /// short of the first wall on the way.
+    fn dead_reckon(world: &World, last: [f32; 2], vel: [f32; 2], stale: f32) -> [f32; 2] {
+        let h = stale.min(ANTICIPATE_S);
+        let mut p = last;
+        let n = (h / 0.1).ceil() as usize;
+        for i in 1..=n {
+            let tk = (i as f32 * 0.1).min(h);
+            let q = [last[0] + vel[0] * tk, last[1] + vel[1] * tk];
+            if !world.circle_free(q, 0.2) || !world.line_of_sight(last, q) {
+                break;
+            }
+            p = q;
+        }
+        p
     }
 
     fn push_trail(&mut self, p: [f32; 2]) {
@@ -129,7 +164,15 @@ impl Expert {
             self.push_trail(r);
         }
         let (pos, mut vel) = if self.camera_only {
-            self.sighted(sim)
+            let (last, vel, stale, seen_vel) = self.sighted(sim);
+            if self.anticipate && stale > 0.0 {
+                (
+                    Self::dead_reckon(&sim.spec.world, last, seen_vel, stale),
+                    vel,
+                )
+            } else {
+                (last, vel)
+            }
         } else {
             (sim.target().pos, sim.target().vel)
         };
@@ -359,4 +402,44 @@ fn avoid(
         }
     }
     wps
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// Dead reckoning goes as far as the last seen velocity carries the
+    /// target in the time since, at most [`ANTICIPATE_S`], and never through
+    /// or into a wall.
+    #[test]
+    fn dead_reckoning_is_capped_and_stops_at_walls() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let world = World::generate(&mut rng);
+        let (mut walled, mut free) = (0, 0);
+        for i in 0..200 {
+            let last = world.random_walkable(&mut rng);
+            let a = i as f32 * 0.7;
+            let vel = [a.cos() * 1.2, a.sin() * 1.2];
+            for stale in [0.5f32, 2.0, 10.0] {
+                let p = Expert::dead_reckon(&world, last, vel, stale);
+                let d = dist(last, p);
+                let reach = 1.2 * stale.min(ANTICIPATE_S);
+                assert!(d <= reach + 1e-3, "went {d} m, at most {reach}");
+                assert!(world.line_of_sight(last, p), "through a wall");
+                if d > 0.0 {
+                    assert!(world.circle_free(p, 0.2), "into a wall");
+                }
+                if stale == 10.0 {
+                    if d < reach - 0.2 {
+                        walled += 1;
+                    } else {
+                        free += 1;
+                    }
+                }
+            }
+        }
+        // Both cases occur in a generated world.
+        assert!(walled > 0 && free > 0, "walled {walled}, free {free}");
+    }
 }

@@ -104,6 +104,8 @@ pub enum Teacher {
     Camera,
     /// [`Expert::reactive`]: last sighting, no extrapolation.
     Reactive,
+    /// [`Expert::anticipating`]: last sighting, dead-reckoned while unseen.
+    Anticipating,
 }
 
 /// Collected samples and every text they contain (for the vocabulary).
@@ -257,6 +259,7 @@ fn episode(
         Teacher::Expert => None,
         Teacher::Camera => Some(Expert::camera()),
         Teacher::Reactive => Some(Expert::reactive()),
+        Teacher::Anticipating => Some(Expert::anticipating()),
     };
     let mut driver = match &opts.student {
         Some(s) => {
