@@ -3,7 +3,8 @@
 # same episodes (seed 1000+, disjoint from training's 0..=99 and held-out seeds),
 # then held-out VQA accuracy, then a markdown table (OUT_DIR/table.md).
 # Usage: tools/eval_report.sh [MODEL_DIR] [EPISODES] [OUT_DIR]
-# (POLICIES="model baseline" to run a subset; expert-reactive is the teacher,
+# (POLICIES="model baseline" to run a subset; expert-anticipating is the teacher
+#  since session 9, expert-reactive the one before,
 #  standstill the floor;
 #  VQA_EPISODES=0 skips the VQA check.)
 set -euo pipefail
@@ -14,7 +15,7 @@ bin=${TRACKVLA_BIN:-target/release/trackvla}
 vqa_episodes=${VQA_EPISODES:-10}
 mkdir -p "$out"
 for task in stt dt at; do
-  for policy in ${POLICIES:-model expert expert-reactive baseline standstill}; do
+  for policy in ${POLICIES:-model expert expert-anticipating expert-reactive baseline standstill}; do
     "$bin" eval --task "$task" --episodes "$episodes" --seed 1000 --policy "$policy" \
       --model "$model" --jobs 2 --json --jsonl "$out/$task-$policy.jsonl" \
       > "$out/$task-$policy.json"
