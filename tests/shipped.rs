@@ -3,8 +3,8 @@
 //! optimiser never trained on, and the same checkpoint answering through the
 //! server (tracking and VQA). These fail if the shipped model stops tracking.
 //! The thresholds come from measurement (weights/tiny/REPORT.md): on these 10
-//! episodes the shipped model (session 8's k1) scores SR 0.30, TR 0.696
-//! (session 7's e1: SR 0.20, TR 0.716), standing still SR 0.10, TR 0.247,
+//! episodes the shipped model (session 9's k2) scores SR 0.30, TR 0.721
+//! (session 8's k1: SR 0.30, TR 0.696; session 7's e1: SR 0.20, TR 0.716), standing still SR 0.10, TR 0.247,
 //! session 6's model SR 0.30, TR 0.533 (so TR must stay above stand-still +
 //! 0.3: a fall back to session 6's level fails), and the seeded random
 //! checkpoint SR 0.00, TR 0.16. Seed 4242 is
@@ -122,12 +122,35 @@ fn shipped_model_answers_through_the_server() {
         let wps = last["waypoints"].as_array().expect("waypoints");
         assert_eq!(wps.len(), 10);
         // The plan moves forward towards the person (1.5–2.5 m ahead).
-        let end_x = wps[9][0].as_f64().unwrap();
-        assert!(end_x > 0.2 && end_x < 4.0, "last waypoint x {end_x}");
+        // The plan is the teacher's on this state: the person stands 2.0 m
+        // ahead, slightly right, so the expert steps 0.28 m forward and turns
+        // right by 0.33 rad (its first and last waypoints coincide). Every
+        // teacher (privileged, reactive, anticipating) plans the same here.
+        // Tolerance 0.25 m: a stand-still plan is 0.30 m off (k2 measured
+        // 0.02 m at the first waypoint, 0.14 m at the last; yaw within 0.01).
+        let want = trackvla::sim::expert::Expert::default().act(&sim);
+        for k in [0, 9] {
+            let w = wps[k].as_array().expect("waypoint");
+            let (x, y, yaw) = (
+                w[0].as_f64().unwrap() as f32,
+                w[1].as_f64().unwrap() as f32,
+                w[2].as_f64().unwrap() as f32,
+            );
+            let [ex, ey, eyaw] = want[k];
+            let off = ((x - ex).powi(2) + (y - ey).powi(2)).sqrt();
+            assert!(
+                off < 0.25,
+                "waypoint {k} ({x:.2}, {y:.2}) is {off:.2} m from the expert's ({ex:.2}, {ey:.2})"
+            );
+            assert!(
+                (yaw - eyaw).abs() < 0.3,
+                "waypoint {k} yaw {yaw:.2} vs the expert's {eyaw:.2}"
+            );
+        }
         // The simulator's recognition questions about this view, answered by
-        // the server from the session's frames. The model answers 67.9 % of
+        // the server from the session's frames. The model answers 71.2 % of
         // held-out questions over such windows (REPORT.md) and 4 of these 4
-        // (session 7's model 4, session 6's 3); at least half must be right.
+        // (sessions 7's and 8's models 4, session 6's 3); at least half must be right.
         let qs = questions(
             &sim,
             &in_view(&sim),

@@ -3,9 +3,9 @@
 # Each stage is the command that was run, with `--stop-after` set to the step at
 # which its `--minutes` budget stopped it (the schedule still spans `--steps`)
 # and `--vqa-frames 1` where it was trained before recognition questions saw
-# the history window. About 3 h 10 min on 2 cores (stage 1 ≈ 25 min without
-# its unused LLM stage, then 28 + 29 + 20 + 48 + ≈ 38 min).
-# Usage: tools/train_tiny.sh [OUT_DIR]   (the result is OUT_DIR/k1)
+# the history window. About 4 h 10 min on 2 cores (stage 1 ≈ 25 min without
+# its unused LLM stage, then 28 + 29 + 20 + 48 + ≈ 38 + 59 min).
+# Usage: tools/train_tiny.sh [OUT_DIR]   (the result is OUT_DIR/k2)
 set -euo pipefail
 out=${1:-runs/tiny}
 bin=${TRACKVLA_BIN:-target/release/trackvla}
@@ -40,3 +40,11 @@ common=(--seed 7 --teacher reactive --batch 32 --lambda 1 --plan-probe 100 --min
 "$bin" train --out "$out/k1" "${common[@]}" --episodes 20 --tower "$out/e1" --init "$out/e1" \
   --keep-anchors --dagger "$out/d7,$out/e1" --dagger-episodes 20 --dagger-beta 0.3 --lr 5e-4 \
   --steps 600 --stop-after 200 --val-every 200 --loop-check 8 --vqa-frames 32
+# 7. k2 (session 9): DAgger's third iteration, aggregated, relabelled by the anticipating teacher
+#    (camera-limited, dead-reckons an unseen target): d7 and e1 drive their episodes again, k1
+#    20 more per task; k1 continued on the union; weights/tiny is its step 400 (its last and
+#    best closed-loop check).
+"$bin" train --out "$out/k2" --seed 7 --teacher anticipating --batch 32 --lambda 1 \
+  --plan-probe 100 --minutes 120 --episodes 20 --tower "$out/e1" --init "$out/k1" \
+  --keep-anchors --dagger "$out/d7,$out/e1,$out/k1" --dagger-episodes 20 \
+  --dagger-beta 0.3 --lr 5e-4 --steps 400 --val-every 200 --loop-check 8 --vqa-frames 32
