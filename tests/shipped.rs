@@ -121,13 +121,12 @@ fn shipped_model_answers_through_the_server() {
         }
         let wps = last["waypoints"].as_array().expect("waypoints");
         assert_eq!(wps.len(), 10);
-        // The plan moves forward towards the person (1.5–2.5 m ahead).
         // The plan is the teacher's on this state: the person stands 2.0 m
         // ahead, slightly right, so the expert steps 0.28 m forward and turns
         // right by 0.33 rad (its first and last waypoints coincide). Every
         // teacher (privileged, reactive, anticipating) plans the same here.
         // Tolerance 0.25 m: a stand-still plan is 0.30 m off (k2 measured
-        // 0.02 m at the first waypoint, 0.14 m at the last; yaw within 0.01).
+        // 0.02 m at the first waypoint, 0.14 m at the last; yaw 0.09 and 0.00 rad off).
         let want = trackvla::sim::expert::Expert::default().act(&sim);
         for k in [0, 9] {
             let w = wps[k].as_array().expect("waypoint");

@@ -95,8 +95,10 @@ impl Expert {
         self.seen.clear();
     }
 
-    /// The camera-limited expert's (position, velocity) of the target: its
-    /// last sighting and the mean velocity over the sightings of the last 0.5 s.
+    /// The camera-limited expert's view of the target: its last sighting, the
+    /// velocity to plan with (the mean over the sightings of the 0.5 s before
+    /// the last one; zero once that is 0.5 s old), the seconds since the last
+    /// sighting, and that mean velocity however old it is (for dead reckoning).
     fn sighted(&mut self, sim: &Sim) -> ([f32; 2], [f32; 2], f32, [f32; 2]) {
         let t = sim.target();
         if sim.faces(0) && dist([sim.robot.x, sim.robot.y], t.pos) < 8.0 {
