@@ -761,16 +761,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         Ok(())
     };
     let bar = progress(a.steps, "train", "steps");
-    // `--minutes` counts from the start, collection included: on a slow machine the
-    // collection alone can spend it, and the run would then save its initial weights.
     let deadline = t_start + Duration::from_secs_f64(a.minutes * 60.0);
-    if Instant::now() >= deadline {
-        tracing::warn!(
-            minutes = a.minutes,
-            elapsed_min = t_start.elapsed().as_secs_f64() / 60.0,
-            "--minutes was spent before the first optimiser step: no step will run"
-        );
-    }
     let rows = train(
         &model,
         &bank,
