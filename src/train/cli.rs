@@ -149,6 +149,14 @@ pub struct TrainArgs {
     /// β: probability that the expert drives a 10-step block of a DAgger episode.
     #[arg(long, default_value_t = 0.3)]
     pub dagger_beta: f32,
+    /// DAgger drive cache: each `--dagger` checkpoint's episodes are replayed
+    /// from `DIR/<index>-<name>.safetensors` when it was recorded from the
+    /// same weights and options (seed, episodes, tasks, step limit, β), and
+    /// driven and recorded there otherwise. A replay skips the checkpoint's
+    /// forward passes (most of the collection time); the states are the
+    /// same, labelled by this run's `--teacher`.
+    #[arg(long)]
+    pub drives: Option<PathBuf>,
     /// Episode seed of the closed-loop check (disjoint from training and
     /// from the evaluation's seed 1000).
     #[arg(long, default_value_t = 4242)]
@@ -451,7 +459,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             student.config.vision.image_size,
             cfg.vision.image_size
         );
-        let dopts = CollectOptions {
+        let mut dopts = CollectOptions {
             episodes: a.dagger_episodes,
             seed: a.seed ^ 0xDA66_0000_0000 ^ ((k as u64) << 24),
             student: Some(Student {
@@ -461,10 +469,42 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             }),
             ..copts.clone()
         };
+        let cache = match &a.drives {
+            Some(root) => {
+                let name = dir.file_name().map_or_else(
+                    || "checkpoint".to_string(),
+                    |n| n.to_string_lossy().into_owned(),
+                );
+                let key = crate::train::drives::DriveKey {
+                    model_hash: crate::train::drives::checkpoint_hash(dir)?,
+                    seed: dopts.seed,
+                    episodes: dopts.episodes,
+                    tasks: dopts.tasks.clone(),
+                    max_steps: dopts.max_steps,
+                    perturb: dopts.perturb,
+                    beta: a.dagger_beta,
+                    block: 10,
+                };
+                Some((root.join(format!("{k}-{name}.safetensors")), key))
+            }
+            None => None,
+        };
+        if let Some((path, key)) = &cache {
+            if let Some(d) = crate::train::drives::load(path, key)? {
+                tracing::info!(path = %path.display(), "replaying recorded drives");
+                dopts.replay = Some(std::sync::Arc::new(d));
+            }
+        }
+        let replayed = dopts.replay.is_some();
         let bar = progress(a.dagger_episodes * a.tasks.len(), "dagger", "episodes");
         let d = collect(&cfg.vision, grid, &dopts, || bar.inc(1))?;
         bar.finish();
+        if let Some((path, key)) = cache.as_ref().filter(|_| !replayed) {
+            crate::train::drives::save(path, key, &d.drives)?;
+            tracing::info!(path = %path.display(), "recorded the drives");
+        }
         tracing::info!(
+            replayed,
             from = %dir.display(),
             frames = d.crops.len(),
             track = d.track.len(),
@@ -789,8 +829,10 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
                     }
                 }
             }
+            // Flushed every step (seconds apart), so a stopped run keeps its log.
             if let Ok(s) = serde_json::to_string(r) {
                 let _ = writeln!(log_file, "{s}");
+                let _ = log_file.flush();
             }
         },
     )?;

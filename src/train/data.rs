@@ -54,6 +54,28 @@ pub struct CollectOptions {
     /// the samples are the states the student itself reaches, each labelled
     /// by the teacher from there. `None`: the expert drives (with DART noise).
     pub student: Option<Student>,
+    /// Episodes to replay instead of driving them, one per episode in
+    /// collection order (task by task, episode by episode): each step executes
+    /// the recorded plan, so the states (and, with any teacher, their labels)
+    /// are those of the recorded run without the student's forward passes.
+    pub replay: Option<std::sync::Arc<Vec<Drive>>>,
+}
+
+/// What one episode executed, step by step: enough to replay it exactly (the
+/// simulator is deterministic given its seed and the executed plans), so a
+/// DAgger iteration's driven states can be relabelled without re-running the
+/// checkpoint that drove them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Drive {
+    pub task: Task,
+    pub seed: u64,
+    /// The plan executed at each step (the student's, or the expert's when it
+    /// had the block).
+    pub plans: Vec<Vec<[f32; 3]>>,
+    /// Steps the student drove, and the sum of its last waypoint's distance
+    /// (m) from the label's over them (as in [`Collected`]).
+    pub student_steps: usize,
+    pub student_err_sum: f64,
 }
 
 /// The driver of DAgger episodes: a checkpoint fed as `trackvla eval` feeds it.
@@ -90,6 +112,7 @@ impl Default for CollectOptions {
             jobs: 2,
             teacher: Teacher::Expert,
             student: None,
+            replay: None,
         }
     }
 }
@@ -126,6 +149,8 @@ pub struct Collected {
     /// DAgger: sum over those steps of the distance (m) between the student's
     /// last waypoint and the label's.
     pub student_err_sum: f64,
+    /// Per episode, in collection order: what it executed (to replay it).
+    pub drives: Vec<Drive>,
 }
 
 impl Collected {
@@ -147,6 +172,7 @@ impl Collected {
         self.episodes += p.episodes;
         self.student_steps += p.student_steps;
         self.student_err_sum += p.student_err_sum;
+        self.drives.extend(p.drives);
     }
 }
 
@@ -177,7 +203,8 @@ pub fn encode_frames(
     Ok(bank)
 }
 
-/// Runs the episodes (expert- or student-driven) on `opts.jobs` threads (merged in a fixed order,
+/// Runs the episodes (expert- or student-driven, or replayed from
+/// `opts.replay`) on `opts.jobs` threads (merged in a fixed order,
 /// so the result does not depend on the thread count); `on_episode` ticks a
 /// progress bar. `grid` is the fine-token grid side the frame labels are made for.
 pub fn collect(
@@ -199,6 +226,20 @@ pub fn collect(
             })
         })
         .collect();
+    if let Some(r) = &opts.replay {
+        if r.len() != jobs.len() {
+            return Err(Error::Invalid(format!(
+                "replay has {} episodes, this collection {}",
+                r.len(),
+                jobs.len()
+            )));
+        }
+        if let Some(k) = (0..jobs.len()).find(|&k| (r[k].task, r[k].seed) != jobs[k]) {
+            return Err(Error::Invalid(format!(
+                "replayed episode {k} is not this collection's (another seed or task)"
+            )));
+        }
+    }
     let next = std::sync::atomic::AtomicUsize::new(0);
     let mut parts: Vec<Option<Result<Collected>>> = (0..jobs.len()).map(|_| None).collect();
     std::thread::scope(|scope| {
@@ -211,8 +252,9 @@ pub fn collect(
                 let Some(&(task, seed)) = jobs.get(k) else {
                     break;
                 };
+                let replay = opts.replay.as_ref().and_then(|r| r.get(k));
                 if tx
-                    .send((k, episode(task, seed, vision, grid, opts)))
+                    .send((k, episode(task, seed, vision, grid, opts, replay)))
                     .is_err()
                 {
                     break;
@@ -232,13 +274,15 @@ pub fn collect(
     Ok(out)
 }
 
-/// One episode of `task`, driven by the expert or the student (frame ids local to it).
+/// One episode of `task`, driven by the expert or the student, or replaying
+/// `replay` (frame ids local to it).
 fn episode(
     task: Task,
     seed: u64,
     vision: &VisionConfig,
     grid: usize,
     opts: &CollectOptions,
+    replay: Option<&Drive>,
 ) -> Result<Collected> {
     let mut out = Collected::default();
     let cfg = SimConfig {
@@ -262,13 +306,14 @@ fn episode(
         Teacher::Anticipating => Some(Expert::anticipating()),
     };
     let mut driver = match &opts.student {
-        Some(s) => {
+        Some(s) if replay.is_none() => {
             let mut p = ModelPolicy::new(s.model.clone());
             p.reset(&instruction, seed).map_err(sim_err)?;
             Some((p, s))
         }
-        None => None,
+        _ => None,
     };
+    let mut executed: Vec<Vec<[f32; 3]>> = Vec::new();
     // Its own generator, so β = 1 replays the expert episode exactly.
     let mut block_rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xB10C);
     let mut expert_drives = true;
@@ -337,23 +382,51 @@ fn episode(
             }
         }
         delta = 0.9 * delta + normal.sample(&mut rng);
-        let exec = match student {
-            Some(own) if !expert_drives => {
-                if let (Some(a), Some(b)) = (own.last(), label.last()) {
-                    out.student_err_sum += f64::from((a[0] - b[0]).hypot(a[1] - b[1]));
+        let exec = match (replay, student) {
+            (Some(d), _) => d.plans.get(step).cloned().ok_or_else(|| {
+                Error::Invalid(format!(
+                    "replayed episode (seed {seed}) ended at step {} but runs on here",
+                    d.plans.len()
+                ))
+            })?,
+            (None, student) => match student {
+                Some(own) if !expert_drives => {
+                    if let (Some(a), Some(b)) = (own.last(), label.last()) {
+                        out.student_err_sum += f64::from((a[0] - b[0]).hypot(a[1] - b[1]));
+                    }
+                    out.student_steps += 1;
+                    own
                 }
-                out.student_steps += 1;
-                own
-            }
-            _ if sigma > 0.0 => rotate(&wps, delta),
-            _ => wps,
+                _ if sigma > 0.0 => rotate(&wps, delta),
+                _ => wps,
+            },
         };
         labels.push(label);
         let obs = sim.apply(&exec);
+        executed.push(exec);
         if judge.push(obs).is_some() {
             break;
         }
     }
+    if let Some(d) = replay {
+        if d.plans.len() != executed.len() {
+            return Err(Error::Invalid(format!(
+                "replayed episode (seed {seed}) recorded {} steps but ended after {} \
+                 (the simulator changed since it was recorded?)",
+                d.plans.len(),
+                executed.len()
+            )));
+        }
+        out.student_steps = d.student_steps;
+        out.student_err_sum = d.student_err_sum;
+    }
+    out.drives.push(Drive {
+        task,
+        seed,
+        plans: executed,
+        student_steps: out.student_steps,
+        student_err_sum: out.student_err_sum,
+    });
     let ids: Vec<usize> = (0..out.crops.len()).collect();
     for (t, wps) in labels.into_iter().enumerate() {
         if t.is_multiple_of(opts.track_stride.max(1)) {
@@ -458,5 +531,68 @@ mod tests {
         // Labels still come from the teacher: the first frame is the same
         // state, so its label is the expert episode's.
         assert_eq!(student.track[0].waypoints, expert.track[0].waypoints);
+    }
+
+    /// A student-driven collection replayed from its drives, without the
+    /// student, gives the same samples and statistics; relabelled by another
+    /// teacher, the same states; a drive cut short or for another episode is
+    /// an error, not silently other data.
+    #[test]
+    fn replayed_drives_repeat_the_student_episodes_without_the_student() {
+        let cfg = crate::config::TrackVlaConfig::preset("tiny").expect("tiny preset");
+        let model = std::sync::Arc::new(
+            crate::model::loader::load_model("tiny", &Default::default()).expect("random tiny"),
+        );
+        let base = CollectOptions {
+            tasks: vec![Task::Stt, Task::Dt],
+            episodes: 1,
+            max_steps: 40,
+            teacher: Teacher::Reactive,
+            ..Default::default()
+        };
+        let collect_with =
+            |opts: &CollectOptions| collect(&cfg.vision, cfg.pooling.fine_grid, opts, || {});
+        let driven = collect_with(&CollectOptions {
+            student: Some(Student {
+                model,
+                beta: 0.5,
+                block: 10,
+            }),
+            ..base.clone()
+        })
+        .unwrap();
+        assert!(driven.student_steps > 0 && driven.student_steps < driven.track.len());
+        assert_eq!(driven.drives.len(), 2);
+        let replay = |teacher, drives: Vec<Drive>| {
+            collect_with(&CollectOptions {
+                teacher,
+                replay: Some(std::sync::Arc::new(drives)),
+                ..base.clone()
+            })
+        };
+        let again = replay(Teacher::Reactive, driven.drives.clone()).unwrap();
+        assert_eq!(again.crops, driven.crops);
+        let wps = |c: &Collected| -> Vec<Vec<[f32; 3]>> {
+            c.track.iter().map(|t| t.waypoints.clone()).collect()
+        };
+        assert_eq!(wps(&again), wps(&driven));
+        let qa = |c: &Collected| -> Vec<(Vec<usize>, String, String)> {
+            c.vqa
+                .iter()
+                .map(|v| (v.frames.clone(), v.question.clone(), v.answer.clone()))
+                .collect()
+        };
+        assert_eq!(qa(&again), qa(&driven));
+        assert_eq!(again.student_steps, driven.student_steps);
+        assert_eq!(again.student_err_sum, driven.student_err_sum);
+        assert_eq!(again.drives, driven.drives);
+        let relabelled = replay(Teacher::Anticipating, driven.drives.clone()).unwrap();
+        assert_eq!(relabelled.crops, driven.crops);
+        let mut short = driven.drives.clone();
+        short[0].plans.pop();
+        assert!(replay(Teacher::Reactive, short).is_err());
+        let mut swapped = driven.drives.clone();
+        swapped.swap(0, 1);
+        assert!(replay(Teacher::Reactive, swapped).is_err());
     }
 }

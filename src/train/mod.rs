@@ -8,6 +8,7 @@
 
 pub mod cli;
 pub mod data;
+pub mod drives;
 pub mod kmeans;
 pub mod pretrain;
 pub mod vocab;
