@@ -58,6 +58,9 @@ pub struct CollectOptions {
     /// collection order (task by task, episode by episode): each step executes
     /// the recorded plan, so the states (and, with any teacher, their labels)
     /// are those of the recorded run without the student's forward passes.
+    /// With `student` set too (its β and block; its model unused), the
+    /// student's statistics are scored against this run's labels; without,
+    /// they are the recorded run's.
     pub replay: Option<std::sync::Arc<Vec<Drive>>>,
 }
 
@@ -346,6 +349,13 @@ fn episode(
             Some(t) => t.act(&sim),
             None => wps.clone(),
         };
+        // A replay draws the same blocks as the drive it repeats, so its
+        // driven steps are known and scored against this run's labels.
+        if let (Some(_), Some(s)) = (replay, &opts.student) {
+            if step.is_multiple_of(s.block.max(1)) {
+                expert_drives = block_rng.random::<f32>() < s.beta;
+            }
+        }
         // The student sees every frame (its history window), drives or not.
         let student = match driver.as_mut() {
             Some((p, s)) => {
@@ -383,12 +393,21 @@ fn episode(
         }
         delta = 0.9 * delta + normal.sample(&mut rng);
         let exec = match (replay, student) {
-            (Some(d), _) => d.plans.get(step).cloned().ok_or_else(|| {
-                Error::Invalid(format!(
-                    "replayed episode (seed {seed}) ended at step {} but runs on here",
-                    d.plans.len()
-                ))
-            })?,
+            (Some(d), _) => {
+                let plan = d.plans.get(step).cloned().ok_or_else(|| {
+                    Error::Invalid(format!(
+                        "replayed episode (seed {seed}) ended at step {} but runs on here",
+                        d.plans.len()
+                    ))
+                })?;
+                if opts.student.is_some() && !expert_drives {
+                    if let (Some(a), Some(b)) = (plan.last(), label.last()) {
+                        out.student_err_sum += f64::from((a[0] - b[0]).hypot(a[1] - b[1]));
+                    }
+                    out.student_steps += 1;
+                }
+                plan
+            }
             (None, student) => match student {
                 Some(own) if !expert_drives => {
                     if let (Some(a), Some(b)) = (own.last(), label.last()) {
@@ -417,8 +436,16 @@ fn episode(
                 executed.len()
             )));
         }
-        out.student_steps = d.student_steps;
-        out.student_err_sum = d.student_err_sum;
+        if opts.student.is_none() {
+            // No blocks to draw: the recorded run's figures (its teacher's).
+            out.student_steps = d.student_steps;
+            out.student_err_sum = d.student_err_sum;
+        } else if out.student_steps != d.student_steps {
+            return Err(Error::Invalid(format!(
+                "replayed episode (seed {seed}): {} driven steps recorded, {} with this β and block",
+                d.student_steps, out.student_steps
+            )));
+        }
     }
     out.drives.push(Drive {
         task,
@@ -563,13 +590,26 @@ mod tests {
         .unwrap();
         assert!(driven.student_steps > 0 && driven.student_steps < driven.track.len());
         assert_eq!(driven.drives.len(), 2);
-        let replay = |teacher, drives: Vec<Drive>| {
+        // Another model, so a replay that ran it would reach other states.
+        let other = std::sync::Arc::new(
+            crate::model::loader::load_model(
+                "tiny",
+                &crate::model::loader::LoadOptions {
+                    seed: 99,
+                    ..Default::default()
+                },
+            )
+            .expect("random tiny"),
+        );
+        let replay_with = |teacher, drives: Vec<Drive>, student: Option<Student>| {
             collect_with(&CollectOptions {
                 teacher,
                 replay: Some(std::sync::Arc::new(drives)),
+                student,
                 ..base.clone()
             })
         };
+        let replay = |teacher, drives| replay_with(teacher, drives, None);
         let again = replay(Teacher::Reactive, driven.drives.clone()).unwrap();
         assert_eq!(again.crops, driven.crops);
         let wps = |c: &Collected| -> Vec<Vec<[f32; 3]>> {
@@ -586,8 +626,26 @@ mod tests {
         assert_eq!(again.student_steps, driven.student_steps);
         assert_eq!(again.student_err_sum, driven.student_err_sum);
         assert_eq!(again.drives, driven.drives);
-        let relabelled = replay(Teacher::Anticipating, driven.drives.clone()).unwrap();
+        let blocks = |beta| Student {
+            model: other.clone(),
+            beta,
+            block: 10,
+        };
+        let scored =
+            replay_with(Teacher::Reactive, driven.drives.clone(), Some(blocks(0.5))).unwrap();
+        assert_eq!(scored.crops, driven.crops);
+        assert_eq!(scored.student_steps, driven.student_steps);
+        assert_eq!(scored.student_err_sum, driven.student_err_sum);
+        // Relabelled: the same states, driven steps scored against the new labels.
+        let relabelled =
+            replay_with(Teacher::Expert, driven.drives.clone(), Some(blocks(0.5))).unwrap();
         assert_eq!(relabelled.crops, driven.crops);
+        assert_eq!(relabelled.student_steps, driven.student_steps);
+        assert_ne!(relabelled.student_err_sum, driven.student_err_sum);
+        assert!(
+            replay_with(Teacher::Reactive, driven.drives.clone(), Some(blocks(0.2))).is_err(),
+            "another β draws other blocks"
+        );
         let mut short = driven.drives.clone();
         short[0].plans.pop();
         assert!(replay(Teacher::Reactive, short).is_err());
