@@ -151,10 +151,10 @@ pub struct TrainArgs {
     pub dagger_beta: f32,
     /// DAgger drive cache: each `--dagger` checkpoint's episodes are replayed
     /// from `DIR/<index>-<name>.safetensors` when it was recorded from the
-    /// same weights and options (seed, episodes, tasks, step limit, β), and
-    /// driven and recorded there otherwise. A replay skips the checkpoint's
-    /// forward passes (most of the collection time); the states are the
-    /// same, labelled by this run's `--teacher`.
+    /// same weights and options (seed, episodes, tasks, step limit,
+    /// perturbation, β), and driven and recorded there otherwise. A replay
+    /// skips the checkpoint's forward passes (most of the collection time);
+    /// the states are the same, labelled by this run's `--teacher`.
     #[arg(long)]
     pub drives: Option<PathBuf>,
     /// Episode seed of the closed-loop check (disjoint from training and
