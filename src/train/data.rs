@@ -177,6 +177,15 @@ impl Collected {
         self.student_err_sum += p.student_err_sum;
         self.drives.extend(p.drives);
     }
+
+    /// Counts a step the student drove with `plan`, and its last waypoint's
+    /// distance from the label's.
+    fn score_student_step(&mut self, plan: &[[f32; 3]], label: &[[f32; 3]]) {
+        if let (Some(a), Some(b)) = (plan.last(), label.last()) {
+            self.student_err_sum += f64::from((a[0] - b[0]).hypot(a[1] - b[1]));
+        }
+        self.student_steps += 1;
+    }
 }
 
 fn sim_err(e: crate::sim::SimError) -> Error {
@@ -401,19 +410,13 @@ fn episode(
                     ))
                 })?;
                 if opts.student.is_some() && !expert_drives {
-                    if let (Some(a), Some(b)) = (plan.last(), label.last()) {
-                        out.student_err_sum += f64::from((a[0] - b[0]).hypot(a[1] - b[1]));
-                    }
-                    out.student_steps += 1;
+                    out.score_student_step(&plan, &label);
                 }
                 plan
             }
             (None, student) => match student {
                 Some(own) if !expert_drives => {
-                    if let (Some(a), Some(b)) = (own.last(), label.last()) {
-                        out.student_err_sum += f64::from((a[0] - b[0]).hypot(a[1] - b[1]));
-                    }
-                    out.student_steps += 1;
+                    out.score_student_step(&own, &label);
                     own
                 }
                 _ if sigma > 0.0 => rotate(&wps, delta),
