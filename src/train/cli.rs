@@ -418,6 +418,9 @@ pub fn plot_main(a: PlotArgs) -> anyhow::Result<()> {
 }
 
 /// Runs the whole training recipe.
+/// Steps per driver block of a DAgger episode (in the drive cache's key too).
+const DAGGER_BLOCK: usize = 10;
+
 pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let t_start = Instant::now();
     let mut cfg = match TrackVlaConfig::preset(&a.config) {
@@ -465,7 +468,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             student: Some(Student {
                 model: student,
                 beta: a.dagger_beta,
-                block: 10,
+                block: DAGGER_BLOCK,
             }),
             ..copts.clone()
         };
@@ -483,7 +486,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
                     max_steps: dopts.max_steps,
                     perturb: dopts.perturb,
                     beta: a.dagger_beta,
-                    block: 10,
+                    block: DAGGER_BLOCK,
                 };
                 Some((root.join(format!("{k}-{name}.safetensors")), key))
             }
