@@ -417,10 +417,10 @@ pub fn plot_main(a: PlotArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs the whole training recipe.
 /// Steps per driver block of a DAgger episode (in the drive cache's key too).
 const DAGGER_BLOCK: usize = 10;
 
+/// Runs the whole training recipe.
 pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let t_start = Instant::now();
     let mut cfg = match TrackVlaConfig::preset(&a.config) {

@@ -321,7 +321,7 @@ fn episode(
         Some(s) if replay.is_none() => {
             let mut p = ModelPolicy::new(s.model.clone());
             p.reset(&instruction, seed).map_err(sim_err)?;
-            Some((p, s))
+            Some(p)
         }
         _ => None,
     };
@@ -358,24 +358,22 @@ fn episode(
             Some(t) => t.act(&sim),
             None => wps.clone(),
         };
-        // A replay draws the same blocks as the drive it repeats, so its
-        // driven steps are known and scored against this run's labels.
-        if let (Some(_), Some(s)) = (replay, &opts.student) {
+        // Who drives this block. A replay draws the same blocks as the drive
+        // it repeats, so its driven steps are known and scored against this
+        // run's labels.
+        if let Some(s) = &opts.student {
             if step.is_multiple_of(s.block.max(1)) {
                 expert_drives = block_rng.random::<f32>() < s.beta;
             }
         }
         // The student sees every frame (its history window), drives or not.
         let student = match driver.as_mut() {
-            Some((p, s)) => {
+            Some(p) => {
                 let obs = Observation {
                     step,
                     jpeg: Some(&jpeg),
                     sim: &sim,
                 };
-                if step.is_multiple_of(s.block.max(1)) {
-                    expert_drives = block_rng.random::<f32>() < s.beta;
-                }
                 Some(p.act(&obs).map_err(sim_err)?)
             }
             None => None,
@@ -409,7 +407,7 @@ fn episode(
                         d.plans.len()
                     ))
                 })?;
-                if opts.student.is_some() && !expert_drives {
+                if !expert_drives {
                     out.score_student_step(&plan, &label);
                 }
                 plan
