@@ -38,6 +38,12 @@ pub struct TrainArgs {
     pub out: PathBuf,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Seed of the optimiser's batch draws and diffusion noise (default:
+    /// `--seed`). A run continued (`--init`) on the same aggregate as its
+    /// predecessor sets another, so that it does not redraw the batches the
+    /// predecessor drew; `--seed` still fixes the episodes (and the drive cache).
+    #[arg(long)]
+    pub sample_seed: Option<u64>,
     /// Wall-clock budget of the whole run (collection + optimisation); the
     /// optimiser stops early when it is reached.
     #[arg(long, default_value_t = 55.0)]
@@ -738,7 +744,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         lambda: a.lambda,
         lr: a.lr,
         warmup_steps: (a.steps / 30).max(10),
-        seed: a.seed,
+        seed: a.sample_seed.unwrap_or(a.seed),
         plan_probe: a.plan_probe,
         stop_after: a.stop_after,
         ..Default::default()
