@@ -38,8 +38,8 @@ pub struct TrainArgs {
     pub out: PathBuf,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Seed of the optimiser's batch draws and diffusion noise (default:
-    /// `--seed`). A run continued (`--init`) on the same aggregate as its
+    /// Seed of the optimisers' batch draws and diffusion noise (the LLM
+    /// training's and `--head-probe`'s; default: `--seed`). A run continued (`--init`) on the same aggregate as its
     /// predecessor sets another, so that it does not redraw the batches the
     /// predecessor drew; `--seed` still fixes the episodes (and the drive cache).
     #[arg(long)]
@@ -688,6 +688,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             "plan value R² from perfect labels"
         );
     }
+    let sample_seed = a.sample_seed.unwrap_or(a.seed);
     if a.head_probe > 0 {
         let popts = TrainOptions {
             steps: a.head_probe,
@@ -695,7 +696,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             lambda: a.lambda,
             lr: a.lr,
             warmup_steps: (a.head_probe / 30).max(10),
-            seed: a.seed,
+            seed: sample_seed,
             ..Default::default()
         };
         let (side, err, cerr) = crate::train::head_probe(
@@ -744,7 +745,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         lambda: a.lambda,
         lr: a.lr,
         warmup_steps: (a.steps / 30).max(10),
-        seed: a.sample_seed.unwrap_or(a.seed),
+        seed: sample_seed,
         plan_probe: a.plan_probe,
         stop_after: a.stop_after,
         ..Default::default()
