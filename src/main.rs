@@ -109,6 +109,9 @@ enum Cmd {
     Train(trackvla::train::cli::TrainArgs),
     /// Redraw a loss-curve PNG from training logs (several runs end to end).
     Plot(trackvla::train::cli::PlotArgs),
+    /// Re-train a checkpoint's vision tower on frames of many simulator scenes
+    /// (for `train --tower`); reports held-out colour and bearing checks.
+    PretrainTower(trackvla::train::tower::TowerArgs),
     /// Held-out recognition (VQA) accuracy of a checkpoint on simulator episodes.
     VqaEval(trackvla::train::cli::VqaEvalArgs),
     /// Robot client: stream frames, follow the trajectories at 50 Hz (see docs/CLIENT.md).
@@ -243,6 +246,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Eval(args) => trackvla::sim::cli::run_eval(args)?,
         Cmd::Train(args) => trackvla::train::cli::train_main(args)?,
         Cmd::Plot(args) => trackvla::train::cli::plot_main(args)?,
+        Cmd::PretrainTower(args) => trackvla::train::tower::pretrain_tower_main(args)?,
         Cmd::VqaEval(args) => trackvla::train::cli::vqa_eval_main(args)?,
         Cmd::Client(args) => trackvla::client::cli::client_main(args)?,
         Cmd::Bench(args) => trackvla::bench::bench_main(args)?,

@@ -204,14 +204,15 @@ fn training_learns_a_colour_conditioned_policy_and_answer() {
     }
 }
 
-/// Vision pre-training learns the per-cell labels (a coloured block in a
-/// random cell, its colour as the "shirt"), and every tower variable moves.
-#[test]
-fn tower_pretraining_learns_cell_colours() {
+/// A tower-sized model (seeded) and synthetic frames for it: a coloured
+/// block in a random cell, its colour as the "shirt".
+fn tower_setup() -> (
+    trackvla::model::TrackVla,
+    Vec<image::RgbImage>,
+    Vec<trackvla::train::pretrain::FrameLabels>,
+) {
     use trackvla::sim::people::NamedColor;
-    use trackvla::train::pretrain::{
-        frame_labels, pretrain_tower, tower_vars, PersonLabel, PretrainOptions,
-    };
+    use trackvla::train::pretrain::{frame_labels, PersonLabel};
     let mut cfg = TrackVlaConfig::from_file(&fixtures().join("ckpt-f32/config.json")).unwrap();
     // Wide enough for the target token's label channels.
     cfg.vision.hidden_size = trackvla::train::pretrain::TARGET_DIMS.div_ceil(8) * 8;
@@ -229,11 +230,6 @@ fn tower_pretraining_learns_cell_colours() {
         },
     )
     .unwrap();
-    let before: Vec<_> = tower_vars(&model)
-        .unwrap()
-        .into_iter()
-        .map(|(n, v)| (n, v.as_tensor().copy().unwrap()))
-        .collect();
     let s = cfg.vision.image_size;
     let cell = s / 8;
     let palette = [
@@ -266,11 +262,27 @@ fn tower_pretraining_learns_cell_colours() {
         labels.push(frame_labels(&ids, s, s, &cfg.vision, 8, &[p]));
         crops.push(img);
     }
+    (model, crops, labels)
+}
+
+/// Vision pre-training learns the per-cell labels (a coloured block in a
+/// random cell, its colour as the "shirt"), and every tower variable moves.
+#[test]
+fn tower_pretraining_learns_cell_colours() {
+    use trackvla::train::pretrain::{pretrain_tower, tower_vars, PretrainOptions};
+    let (model, crops, labels) = tower_setup();
+    let before: Vec<_> = tower_vars(&model)
+        .unwrap()
+        .into_iter()
+        .map(|(n, v)| (n, v.as_tensor().copy().unwrap()))
+        .collect();
     let opts = PretrainOptions {
         steps: 150,
         batch: 8,
         lr: 3e-3,
         seed: 1,
+        gain_jitter: 0.0,
+        stop_after: None,
     };
     let log = pretrain_tower(&model, &crops, &labels, &opts, None, |_| {}).unwrap();
     let mean = |rows: &[trackvla::train::pretrain::PretrainRow],
@@ -298,4 +310,35 @@ fn tower_pretraining_learns_cell_colours() {
             .unwrap();
         assert!(d.to_scalar::<f32>().unwrap() > 0.0, "{name} did not move");
     }
+}
+
+/// Pre-training with the brightness augmentation is seeded: a run stopped
+/// after a few steps (`stop_after`) repeats the start of the longer run step
+/// for step, and the augmentation changes what is trained on.
+#[test]
+fn tower_pretraining_stop_after_replays_the_longer_run() {
+    use trackvla::train::pretrain::{pretrain_tower, PretrainOptions};
+    let run = |gain_jitter: f32, stop_after: Option<usize>| {
+        let (model, crops, labels) = tower_setup();
+        let opts = PretrainOptions {
+            steps: 12,
+            batch: 4,
+            lr: 3e-3,
+            seed: 5,
+            gain_jitter,
+            stop_after,
+        };
+        pretrain_tower(&model, &crops, &labels, &opts, None, |_| {})
+            .unwrap()
+            .iter()
+            .map(|r| r.loss)
+            .collect::<Vec<f32>>()
+    };
+    let short = run(0.3, Some(4));
+    let long = run(0.3, None);
+    assert_eq!(short.len(), 4);
+    assert_eq!(long.len(), 12);
+    assert_eq!(short[..], long[..4]);
+    let plain = run(0.0, Some(4));
+    assert_ne!(plain, short, "the brightness gain changed nothing");
 }

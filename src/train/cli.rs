@@ -19,7 +19,7 @@ use crate::train::pretrain::{cell_targets, copy_tower, pretrain_tower, PretrainO
 use crate::train::{kmeans, load_anchors, set_anchors, train, validate, vocab, TrainOptions};
 
 /// A progress bar over `n` items of a `stage`.
-fn progress(n: usize, stage: &str, unit: &str) -> indicatif::ProgressBar {
+pub(crate) fn progress(n: usize, stage: &str, unit: &str) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(n as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template(&format!(
@@ -351,7 +351,11 @@ const CURVE_COLOURS: [[u8; 3]; 4] = [[0, 0, 0], [200, 30, 30], [30, 30, 200], [3
 
 /// Plots four series of a log, taken from each row by `f`, in
 /// [`CURVE_COLOURS`].
-fn plot_rows<R>(rows: &[R], f: [fn(&R) -> f32; 4], path: &std::path::Path) -> anyhow::Result<()> {
+pub(crate) fn plot_rows<R>(
+    rows: &[R],
+    f: [fn(&R) -> f32; 4],
+    path: &std::path::Path,
+) -> anyhow::Result<()> {
     let series: Vec<([u8; 3], Vec<f32>)> = CURVE_COLOURS
         .iter()
         .zip(f)
@@ -554,6 +558,8 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             batch: a.pretrain_batch,
             lr: a.pretrain_lr,
             seed: a.seed,
+            gain_jitter: 0.0,
+            stop_after: None,
         };
         let pre_deadline = Instant::now() + Duration::from_secs_f64(a.pretrain_minutes * 60.0);
         let mut pre_log =

@@ -286,6 +286,129 @@ pub fn collect(
     Ok(out)
 }
 
+/// Frames for the tower alone: expert episodes of `opts` (DART-perturbed as in
+/// [`collect`]), of which every `stride`-th step is rendered through the
+/// robot's JPEG path and labelled, the steps between only simulated. Many
+/// more scenes (rooms, light, people) then fit the rendering time that
+/// [`collect`] spends on consecutive, nearly identical frames: the tower's
+/// colours over-fit the few scenes of the LLM's collection (session 13).
+/// Returns the crops and labels, episodes in collection order.
+pub fn tower_frames(
+    vision: &VisionConfig,
+    grid: usize,
+    opts: &CollectOptions,
+    stride: usize,
+    mut on_episode: impl FnMut(),
+) -> Result<(Vec<image::RgbImage>, Vec<FrameLabels>)> {
+    let jobs: Vec<(Task, u64)> = opts
+        .tasks
+        .iter()
+        .enumerate()
+        .flat_map(|(ti, &task)| {
+            (0..opts.episodes).map(move |i| {
+                (
+                    task,
+                    episode_seed(opts.seed ^ ((ti as u64 + 1) << 40), i as u64),
+                )
+            })
+        })
+        .collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let mut parts: Vec<Option<Result<TowerFrames>>> = (0..jobs.len()).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::channel();
+        for _ in 0..opts.jobs.clamp(1, jobs.len().max(1)) {
+            let tx = tx.clone();
+            let (jobs, next) = (&jobs, &next);
+            scope.spawn(move || loop {
+                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(&(task, seed)) = jobs.get(k) else {
+                    break;
+                };
+                let r = tower_episode(task, seed, vision, grid, opts, stride.max(1));
+                if tx.send((k, r)).is_err() {
+                    break;
+                }
+            });
+        }
+        drop(tx);
+        for (k, r) in rx {
+            on_episode();
+            parts[k] = Some(r);
+        }
+    });
+    let (mut crops, mut labels) = (Vec::new(), Vec::new());
+    for p in parts {
+        let (c, l) = p.ok_or_else(|| Error::Invalid("a collection worker stopped".into()))??;
+        crops.extend(c);
+        labels.extend(l);
+    }
+    Ok((crops, labels))
+}
+
+/// Crops and labels of one episode's rendered steps.
+type TowerFrames = (Vec<image::RgbImage>, Vec<FrameLabels>);
+
+/// One expert episode of [`tower_frames`]: every `stride`-th step rendered,
+/// starting at an offset drawn from the seed (so short episodes still give
+/// frames at varied phases).
+fn tower_episode(
+    task: Task,
+    seed: u64,
+    vision: &VisionConfig,
+    grid: usize,
+    opts: &CollectOptions,
+    stride: usize,
+) -> Result<TowerFrames> {
+    let cfg = SimConfig {
+        max_steps: opts.max_steps,
+        ..SimConfig::default()
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xDA27);
+    let sigma = rng.random::<f32>() * opts.perturb;
+    let normal = rand_distr::Normal::new(0.0f32, (sigma * 0.44).max(1e-6))
+        .map_err(|e| Error::Invalid(e.to_string()))?;
+    let phase = rng.random_range(0..stride);
+    let mut sim = Sim::new(EpisodeSpec::generate(task, seed), cfg);
+    let mut renderer = Renderer::new(cfg.camera);
+    let mut expert = Expert::default();
+    let mut judge = Judge::new(cfg.max_steps);
+    let (mut crops, mut labels) = (Vec::new(), Vec::new());
+    let mut delta = 0f32;
+    loop {
+        if (sim.step + phase).is_multiple_of(stride) {
+            let img = renderer.render(&sim.spec.world, sim.robot, &sim.figures());
+            let jpeg = encode_jpeg(&img, JPEG_QUALITY).map_err(sim_err)?;
+            let rgb = decode_image(&jpeg, ImageLimits::default())?;
+            crops.push(resize_center_crop(&rgb, vision.image_size));
+            let people: Vec<PersonLabel> = sim
+                .people
+                .iter()
+                .map(|p| PersonLabel::new(&p.appearance, sim.robot.to_local(p.pos)[0]))
+                .collect();
+            labels.push(frame_labels(
+                renderer.person_ids(),
+                cfg.camera.width as usize,
+                cfg.camera.height as usize,
+                vision,
+                grid,
+                &people,
+            ));
+        }
+        let wps = expert.act(&sim);
+        delta = 0.9 * delta + normal.sample(&mut rng);
+        let exec = if sigma > 0.0 {
+            rotate(&wps, delta)
+        } else {
+            wps
+        };
+        if judge.push(sim.apply(&exec)).is_some() {
+            break;
+        }
+    }
+    Ok((crops, labels))
+}
+
 /// One episode of `task`, driven by the expert or the student, or replaying
 /// `replay` (frame ids local to it).
 fn episode(
@@ -482,6 +605,47 @@ fn episode(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The tower's frames are the expert episodes' own states, every
+    /// `stride`-th step from one phase, with the same labels: without noise
+    /// injection both collections drive the same episode, so the strided
+    /// crops are a regular subsequence of the full ones.
+    #[test]
+    fn tower_frames_are_every_stride_th_frame_of_the_expert_episode() {
+        let cfg = crate::config::TrackVlaConfig::preset("tiny").expect("tiny preset");
+        let grid = cfg.pooling.fine_grid;
+        let opts = CollectOptions {
+            tasks: vec![Task::Stt, Task::Dt],
+            episodes: 1,
+            max_steps: 40,
+            perturb: 0.0,
+            ..Default::default()
+        };
+        let full = collect(&cfg.vision, grid, &opts, || {}).unwrap();
+        // Frames of the first (STT) episode: its drive's step count.
+        let n0 = full.drives[0].plans.len();
+        for stride in [1usize, 4] {
+            let (crops, labels) = tower_frames(&cfg.vision, grid, &opts, stride, || {}).unwrap();
+            assert_eq!(crops.len(), labels.len());
+            let first = (0..stride)
+                .find(|&j| full.crops[j] == crops[0])
+                .expect("the first tower frame is one of the episode's first frames");
+            let per_ep0 = (n0 - first).div_ceil(stride);
+            assert!(crops.len() > per_ep0, "the second episode gave no frames");
+            for i in 0..per_ep0 {
+                let j = first + i * stride;
+                assert!(
+                    crops[i] == full.crops[j],
+                    "stride {stride}: frame {i} is not step {j}"
+                );
+                assert_eq!(labels[i].cover, full.labels[j].cover);
+                assert_eq!(labels[i].global, full.labels[j].global);
+            }
+            if stride == 1 {
+                assert_eq!(crops.len(), full.crops.len());
+            }
+        }
+    }
 
     /// Recognition questions are asked over the history window ending at
     /// their frame (as a session's VQA sees it); the identity question over

@@ -11,6 +11,7 @@ pub mod data;
 pub mod drives;
 pub mod kmeans;
 pub mod pretrain;
+pub mod tower;
 pub mod vocab;
 
 use candle_core::{DType, Tensor, Var, D};

@@ -224,6 +224,13 @@ pub struct PretrainOptions {
     pub batch: usize,
     pub lr: f64,
     pub seed: u64,
+    /// Brightness augmentation: each drawn frame's pixels are scaled by a
+    /// gain drawn from [1 − j, 1 + j] (0: none). The simulator's light varies
+    /// by room and distance, and cloth colours are named under any light.
+    pub gain_jitter: f32,
+    /// Stop after this many steps, the schedule still spanning `steps`:
+    /// replays exactly a run that its time budget stopped.
+    pub stop_after: Option<usize>,
 }
 
 /// One logged pre-training step.
@@ -351,7 +358,7 @@ pub fn pretrain_tower(
     let t0 = std::time::Instant::now();
     let warm = (opts.steps / 20).max(5);
     let mut log = Vec::new();
-    for step in 0..opts.steps {
+    for step in 0..opts.steps.min(opts.stop_after.unwrap_or(usize::MAX)) {
         if deadline.is_some_and(|d| std::time::Instant::now() >= d) {
             tracing::warn!(step, "pre-training time budget reached; stopping early");
             break;
@@ -366,8 +373,19 @@ pub fn pretrain_tower(
         let idx: Vec<usize> = (0..opts.batch)
             .map(|_| rng.random_range(0..crops.len()))
             .collect();
-        let batch: Vec<&image::RgbImage> = idx.iter().map(|i| &crops[*i]).collect();
-        let px = crops_to_pixels(&batch, model)?;
+        let px = if opts.gain_jitter > 0.0 {
+            let lit: Vec<image::RgbImage> = idx
+                .iter()
+                .map(|i| {
+                    let g = 1.0 + opts.gain_jitter * rng.random_range(-1.0f32..=1.0);
+                    scale_brightness(&crops[*i], g)
+                })
+                .collect();
+            crops_to_pixels(&lit.iter().collect::<Vec<_>>(), model)?
+        } else {
+            let batch: Vec<&image::RgbImage> = idx.iter().map(|i| &crops[*i]).collect();
+            crops_to_pixels(&batch, model)?
+        };
         let fine = model.encode_pixels(px)?.fine; // (B, n, C)
         let (b, n, _) = fine.dims3()?;
         let mut tgt = Vec::with_capacity(b * n * c);
@@ -449,6 +467,15 @@ pub fn pretrain_tower(
     Ok(log)
 }
 
+/// `im` with every channel scaled by `gain` (saturating at 255).
+pub fn scale_brightness(im: &image::RgbImage, gain: f32) -> image::RgbImage {
+    let mut out = im.clone();
+    for v in out.iter_mut() {
+        *v = (*v as f32 * gain).round().clamp(0.0, 255.0) as u8;
+    }
+    out
+}
+
 /// Index of the largest value (0 for an empty slice).
 fn argmax(v: &[f32]) -> usize {
     v.iter()
@@ -512,6 +539,17 @@ mod tests {
             depth: 2.0,
         };
         frame_labels(&ids, w, h, &cfg, 8, &[p])
+    }
+
+    #[test]
+    fn brightness_scales_every_channel_and_saturates() {
+        let im =
+            image::RgbImage::from_fn(3, 2, |x, y| image::Rgb([10 * x as u8, 100, 200 + y as u8]));
+        let dark = scale_brightness(&im, 0.5);
+        let bright = scale_brightness(&im, 1.5);
+        assert_eq!(dark.get_pixel(2, 1).0, [10, 50, 101]);
+        assert_eq!(bright.get_pixel(2, 1).0, [30, 150, 255]);
+        assert_eq!(scale_brightness(&im, 1.0), im);
     }
 
     #[test]
