@@ -215,18 +215,10 @@ pub fn encode_frames(
     Ok(bank)
 }
 
-/// Runs the episodes (expert- or student-driven, or replayed from
-/// `opts.replay`) on `opts.jobs` threads (merged in a fixed order,
-/// so the result does not depend on the thread count); `on_episode` ticks a
-/// progress bar. `grid` is the fine-token grid side the frame labels are made for.
-pub fn collect(
-    vision: &VisionConfig,
-    grid: usize,
-    opts: &CollectOptions,
-    mut on_episode: impl FnMut(),
-) -> Result<Collected> {
-    let jobs: Vec<(Task, u64)> = opts
-        .tasks
+/// The (task, seed) of every episode `opts` asks for, task by task: the
+/// collection order of [`collect`] and [`tower_frames`].
+fn episode_jobs(opts: &CollectOptions) -> Vec<(Task, u64)> {
+    opts.tasks
         .iter()
         .enumerate()
         .flat_map(|(ti, &task)| {
@@ -237,7 +229,20 @@ pub fn collect(
                 )
             })
         })
-        .collect();
+        .collect()
+}
+
+/// Runs the episodes (expert- or student-driven, or replayed from
+/// `opts.replay`) on `opts.jobs` threads (merged in a fixed order,
+/// so the result does not depend on the thread count); `on_episode` ticks a
+/// progress bar. `grid` is the fine-token grid side the frame labels are made for.
+pub fn collect(
+    vision: &VisionConfig,
+    grid: usize,
+    opts: &CollectOptions,
+    mut on_episode: impl FnMut(),
+) -> Result<Collected> {
+    let jobs = episode_jobs(opts);
     if let Some(r) = &opts.replay {
         if r.len() != jobs.len() {
             return Err(Error::Invalid(format!(
@@ -300,19 +305,7 @@ pub fn tower_frames(
     stride: usize,
     mut on_episode: impl FnMut(),
 ) -> Result<(Vec<image::RgbImage>, Vec<FrameLabels>)> {
-    let jobs: Vec<(Task, u64)> = opts
-        .tasks
-        .iter()
-        .enumerate()
-        .flat_map(|(ti, &task)| {
-            (0..opts.episodes).map(move |i| {
-                (
-                    task,
-                    episode_seed(opts.seed ^ ((ti as u64 + 1) << 40), i as u64),
-                )
-            })
-        })
-        .collect();
+    let jobs = episode_jobs(opts);
     let next = std::sync::atomic::AtomicUsize::new(0);
     let mut parts: Vec<Option<Result<TowerFrames>>> = (0..jobs.len()).map(|_| None).collect();
     std::thread::scope(|scope| {
