@@ -295,8 +295,9 @@ pub fn collect(
 /// [`collect`]), of which every `stride`-th step is rendered through the
 /// robot's JPEG path and labelled, the steps between only simulated. Many
 /// more scenes (rooms, light, people) then fit the rendering time that
-/// [`collect`] spends on consecutive, nearly identical frames: the tower's
-/// colours over-fit the few scenes of the LLM's collection (session 13).
+/// [`collect`] spends on consecutive, nearly identical frames: a tower
+/// pre-trained on one collection's few scenes names colours worse on unseen
+/// ones (docs/TRAINING.md, session 14).
 /// Returns the crops and labels, episodes in collection order.
 pub fn tower_frames(
     vision: &VisionConfig,
