@@ -240,7 +240,7 @@ pub fn collect(
     vision: &VisionConfig,
     grid: usize,
     opts: &CollectOptions,
-    mut on_episode: impl FnMut(),
+    on_episode: impl FnMut(),
 ) -> Result<Collected> {
     let jobs = episode_jobs(opts);
     if let Some(r) = &opts.replay {
@@ -257,23 +257,44 @@ pub fn collect(
             )));
         }
     }
+    let parts = run_episodes(
+        &jobs,
+        opts.jobs,
+        |k, task, seed| {
+            let replay = opts.replay.as_ref().and_then(|r| r.get(k));
+            episode(task, seed, vision, grid, opts, replay)
+        },
+        on_episode,
+    )?;
+    let mut out = Collected::default();
+    for p in parts {
+        out.append(p);
+    }
+    Ok(out)
+}
+
+/// Runs `work(k, task, seed)` for every job on `threads` threads and returns
+/// the results in job order (so they do not depend on the thread count), the
+/// first error in that order if any; `on_episode` ticks as each job ends.
+fn run_episodes<T: Send>(
+    jobs: &[(Task, u64)],
+    threads: usize,
+    work: impl Fn(usize, Task, u64) -> Result<T> + Sync,
+    mut on_episode: impl FnMut(),
+) -> Result<Vec<T>> {
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let mut parts: Vec<Option<Result<Collected>>> = (0..jobs.len()).map(|_| None).collect();
+    let mut parts: Vec<Option<Result<T>>> = (0..jobs.len()).map(|_| None).collect();
     std::thread::scope(|scope| {
         let (tx, rx) = std::sync::mpsc::channel();
-        for _ in 0..opts.jobs.clamp(1, jobs.len().max(1)) {
+        for _ in 0..threads.clamp(1, jobs.len().max(1)) {
             let tx = tx.clone();
-            let (jobs, next) = (&jobs, &next);
+            let (next, work) = (&next, &work);
             scope.spawn(move || loop {
                 let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 let Some(&(task, seed)) = jobs.get(k) else {
                     break;
                 };
-                let replay = opts.replay.as_ref().and_then(|r| r.get(k));
-                if tx
-                    .send((k, episode(task, seed, vision, grid, opts, replay)))
-                    .is_err()
-                {
+                if tx.send((k, work(k, task, seed))).is_err() {
                     break;
                 }
             });
@@ -284,11 +305,10 @@ pub fn collect(
             parts[k] = Some(r);
         }
     });
-    let mut out = Collected::default();
-    for p in parts {
-        out.append(p.ok_or_else(|| Error::Invalid("a collection worker stopped".into()))??);
-    }
-    Ok(out)
+    parts
+        .into_iter()
+        .map(|p| p.ok_or_else(|| Error::Invalid("a collection worker stopped".into()))?)
+        .collect()
 }
 
 /// Frames for the tower alone: expert episodes of `opts` (DART-perturbed as in
@@ -304,36 +324,16 @@ pub fn tower_frames(
     grid: usize,
     opts: &CollectOptions,
     stride: usize,
-    mut on_episode: impl FnMut(),
+    on_episode: impl FnMut(),
 ) -> Result<(Vec<image::RgbImage>, Vec<FrameLabels>)> {
-    let jobs = episode_jobs(opts);
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let mut parts: Vec<Option<Result<TowerFrames>>> = (0..jobs.len()).map(|_| None).collect();
-    std::thread::scope(|scope| {
-        let (tx, rx) = std::sync::mpsc::channel();
-        for _ in 0..opts.jobs.clamp(1, jobs.len().max(1)) {
-            let tx = tx.clone();
-            let (jobs, next) = (&jobs, &next);
-            scope.spawn(move || loop {
-                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                let Some(&(task, seed)) = jobs.get(k) else {
-                    break;
-                };
-                let r = tower_episode(task, seed, vision, grid, opts, stride.max(1));
-                if tx.send((k, r)).is_err() {
-                    break;
-                }
-            });
-        }
-        drop(tx);
-        for (k, r) in rx {
-            on_episode();
-            parts[k] = Some(r);
-        }
-    });
+    let parts = run_episodes(
+        &episode_jobs(opts),
+        opts.jobs,
+        |_, task, seed| tower_episode(task, seed, vision, grid, opts, stride.max(1)),
+        on_episode,
+    )?;
     let (mut crops, mut labels) = (Vec::new(), Vec::new());
-    for p in parts {
-        let (c, l) = p.ok_or_else(|| Error::Invalid("a collection worker stopped".into()))??;
+    for (c, l) in parts {
         crops.extend(c);
         labels.extend(l);
     }
