@@ -224,8 +224,11 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
         use std::io::Write;
         let line = serde_json::to_string(r)?;
         {
+            // Flushed per episode: a watched or interrupted row shows every finished episode.
             let mut f = out.lock().unwrap_or_else(|e| e.into_inner());
-            writeln!(f, "{line}").map_err(|e| SimError::io(&jsonl, e))?;
+            writeln!(f, "{line}")
+                .and_then(|()| f.flush())
+                .map_err(|e| SimError::io(&jsonl, e))?;
         }
         if let Some(dir) = &plot {
             super::plot::save_episode(r, dir)?;
