@@ -163,6 +163,12 @@ pub struct TrainArgs {
     /// the states are the same, labelled by this run's `--teacher`.
     #[arg(long)]
     pub drives: Option<PathBuf>,
+    /// Draw the tracking samples whose current frame shows two or more
+    /// people this many times as often as the others (1: a uniform draw,
+    /// the recipe): the samples where the instruction, not "the nearest
+    /// person", decides whom to follow (DT's and AT's choice).
+    #[arg(long, default_value_t = 1)]
+    pub choice_repeat: usize,
     /// Episode seed of the closed-loop check (disjoint from training and
     /// from the evaluation's seed 1000).
     #[arg(long, default_value_t = 4242)]
@@ -816,12 +822,23 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         }
         Ok(())
     };
+    let (drawn, crowded) =
+        crate::train::repeat_choice_samples(&data.track, &data.labels, a.choice_repeat);
+    if a.choice_repeat > 1 {
+        tracing::info!(
+            crowded,
+            of = data.track.len(),
+            repeat = a.choice_repeat,
+            drawn_from = drawn.len(),
+            "samples with two or more people in view repeated"
+        );
+    }
     let bar = progress(a.steps, "train", "steps");
     let deadline = t_start + Duration::from_secs_f64(a.minutes * 60.0);
     let rows = train(
         &model,
         &bank,
-        &data.track,
+        &drawn,
         &data.vqa,
         &topts,
         Some(deadline),
@@ -890,6 +907,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         "seed": a.seed, "episodes_per_task": a.episodes, "max_steps": a.max_steps,
         "perturb": a.perturb, "frames": bank.len(), "val_samples": val.track.len(), "track_samples": data.track.len(),
         "vqa_samples": data.vqa.len(), "steps_run": rows.len(), "options": topts,
+        "choice_repeat": a.choice_repeat, "crowded_track_samples": crowded,
         "minutes_total": t_start.elapsed().as_secs_f64() / 60.0,
     });
     std::fs::write(

@@ -80,6 +80,34 @@ pub struct TrackItem {
     pub waypoints: Vec<[f32; 3]>,
 }
 
+/// The tracking samples with every one whose current frame shows two or
+/// more people (`labels` by frame id) repeated `repeat` times, so that a
+/// uniform draw over the result sees them `repeat` times as often; returns
+/// the samples and how many were repeated. `repeat` ≤ 1 keeps the draw
+/// uniform (SPEC's recipe).
+pub fn repeat_choice_samples(
+    track: &[TrackItem],
+    labels: &[pretrain::FrameLabels],
+    repeat: usize,
+) -> (Vec<TrackItem>, usize) {
+    let mut out = Vec::with_capacity(track.len());
+    let mut chosen = 0;
+    for t in track {
+        let crowd = labels
+            .get(t.current)
+            .is_some_and(|l| l.people_in_view() >= 2);
+        let n = match crowd && repeat > 1 {
+            true => {
+                chosen += 1;
+                repeat
+            }
+            false => 1,
+        };
+        out.extend(std::iter::repeat_n(t, n).cloned());
+    }
+    (out, chosen)
+}
+
 /// One recognition sample: frames, a question and its answer.
 #[derive(Debug, Clone)]
 pub struct VqaItem {
@@ -1027,6 +1055,51 @@ mod ceiling_tests {
         // (x, y) of the noise items are index patterns a quadratic in (b, d)
         // explains only partly; θ is constant there.
         assert!(r2[0] < 0.5 && r2[1] < 0.5, "noise: {r2:?}");
+    }
+}
+
+#[cfg(test)]
+mod choice_tests {
+    use super::*;
+    use pretrain::{FrameLabels, PersonLabel};
+
+    fn labels(people: &[f32]) -> FrameLabels {
+        let who = people
+            .iter()
+            .map(|&depth| {
+                Some(PersonLabel {
+                    shirt: 1,
+                    pants: 2,
+                    man: false,
+                    depth,
+                })
+            })
+            .chain([None])
+            .collect();
+        FrameLabels {
+            cover: vec![0.0; people.len() + 1],
+            who,
+            global: vec![],
+        }
+    }
+
+    #[test]
+    fn crowded_frames_are_repeated_and_the_rest_kept_once() {
+        // Frame 0: nobody; 1: one person over two cells; 2: two look-alikes.
+        let l = vec![labels(&[]), labels(&[2.0, 2.0]), labels(&[2.0, 3.0])];
+        let item = |current: usize| TrackItem {
+            history: vec![0],
+            current,
+            instruction: format!("item {current}"),
+            waypoints: vec![[current as f32, 0.0, 0.0]],
+        };
+        let track = vec![item(0), item(1), item(2), item(7)];
+        let (out, chosen) = repeat_choice_samples(&track, &l, 3);
+        assert_eq!(chosen, 1);
+        let names: Vec<usize> = out.iter().map(|t| t.current).collect();
+        assert_eq!(names, vec![0, 1, 2, 2, 2, 7]);
+        let (same, none) = repeat_choice_samples(&track, &l, 1);
+        assert_eq!((same.len(), none), (4, 0));
     }
 }
 

@@ -61,6 +61,23 @@ pub struct FrameLabels {
     pub global: Vec<f32>,
 }
 
+impl FrameLabels {
+    /// Distinct people covering at least one cell: frames with two or more
+    /// are the ones where the instruction, not "the nearest person", decides
+    /// whom to follow. A person is its label (appearance and depth), which
+    /// every cell it covers shares.
+    pub fn people_in_view(&self) -> usize {
+        let mut seen: Vec<(u8, u8, bool, u32)> = Vec::new();
+        for p in self.who.iter().flatten() {
+            let key = (p.shirt, p.pants, p.man, p.depth.to_bits());
+            if !seen.contains(&key) {
+                seen.push(key);
+            }
+        }
+        seen.len()
+    }
+}
+
 /// Offset in [`FrameLabels::global`] of the nearest person's (seen, bearing,
 /// ln depth), after the per-shirt and per-pants slots.
 pub const NEAREST: usize = 2 * NamedColor::ALL.len() * 3;
@@ -638,6 +655,41 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn people_in_view_counts_look_alikes_apart_and_ignores_slivers() {
+        let cfg = TrackVlaConfig::preset("tiny").expect("tiny preset").vision;
+        let (w, h) = (640, 480);
+        let p = |depth| PersonLabel {
+            shirt: 3,
+            pants: 5,
+            man: true,
+            depth,
+        };
+        // Two look-alikes (AT's distractor) at different depths, a third
+        // person 2 pixels wide (below a cell's share), nobody else.
+        let mut ids = vec![0u8; w * h];
+        for y in 240..480 {
+            for x in 100..180 {
+                ids[y * w + x] = 1;
+            }
+            for x in 420..500 {
+                ids[y * w + x] = 2;
+            }
+            for x in 300..302 {
+                ids[y * w + x] = 3;
+            }
+        }
+        let people = [p(2.0), p(3.5), PersonLabel { shirt: 1, ..p(1.0) }];
+        let l = frame_labels(&ids, w, h, &cfg, 8, &people);
+        assert_eq!(l.people_in_view(), 2);
+        assert_eq!(
+            one_person((w, h), 240..480, 320..400, true).people_in_view(),
+            1
+        );
+        let empty = frame_labels(&vec![0u8; w * h], w, h, &cfg, 8, &people);
+        assert_eq!(empty.people_in_view(), 0);
     }
 }
 
