@@ -169,6 +169,13 @@ pub struct TrainArgs {
     /// person", decides whom to follow (DT's and AT's choice).
     #[arg(long, default_value_t = 1)]
     pub choice_repeat: usize,
+    /// Cache of the collected aggregate and its tokens (`DIR/items.json`,
+    /// `DIR/tokens.safetensors`; needs `--tower`): loaded when written under
+    /// the same collection options, `--dagger` checkpoints and tower, else
+    /// collected and written there. Skips the collection and the encoding
+    /// (≈ 38 minutes of a run on k3's aggregate).
+    #[arg(long, requires = "tower")]
+    pub data_cache: Option<PathBuf>,
     /// Episode seed of the closed-loop check (disjoint from training and
     /// from the evaluation's seed 1000).
     #[arg(long, default_value_t = 4242)]
@@ -433,38 +440,17 @@ pub fn plot_main(a: PlotArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Steps per driver block of a DAgger episode (in the drive cache's key too).
-const DAGGER_BLOCK: usize = 10;
-
-/// Runs the whole training recipe.
-pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
-    let t_start = Instant::now();
-    let mut cfg = match TrackVlaConfig::preset(&a.config) {
-        Some(c) => c,
-        None => TrackVlaConfig::from_file(std::path::Path::new(&a.config))?,
-    };
-    let opts = LoadOptions {
-        seed: a.seed,
-        ..Default::default()
-    };
-    // The vision tower is the first stage drawn from the seeded generator, so
-    // this collection model and the trained model share its frozen weights.
-    let preset_tok =
-        tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let collector = load_for_training(cfg.clone(), preset_tok, &opts)?;
-    let grid = cfg.pooling.fine_grid;
-    let copts = CollectOptions {
-        tasks: a.tasks.clone(),
-        episodes: a.episodes,
-        seed: a.seed,
-        max_steps: a.max_steps,
-        perturb: a.perturb,
-        teacher: a.teacher,
-        vqa_frames: a.vqa_frames.min(cfg.history_frames),
-        ..Default::default()
-    };
+/// Collects the aggregate `a` asks for: the expert episodes, each `--dagger`
+/// checkpoint's episodes (replayed from `--drives` where recorded) and the
+/// held-out episodes.
+fn collect_aggregate(
+    a: &TrainArgs,
+    cfg: &TrackVlaConfig,
+    grid: usize,
+    copts: &CollectOptions,
+) -> anyhow::Result<(crate::train::data::Collected, crate::train::data::Collected)> {
     let bar = progress(a.episodes * a.tasks.len(), "collect", "episodes");
-    let mut data = collect(&cfg.vision, grid, &copts, || bar.inc(1))?;
+    let mut data = collect(&cfg.vision, grid, copts, || bar.inc(1))?;
     bar.finish();
     for (k, dir) in a.dagger.iter().enumerate() {
         let student = std::sync::Arc::new(crate::model::loader::load_model(
@@ -541,8 +527,99 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         ..copts.clone()
     };
     let val = collect(&cfg.vision, grid, &vopts, || {})?;
+    Ok((data, val))
+}
+
+/// What the aggregate of `a` depends on besides the code (the key of
+/// `--data-cache`): the collection options, each `--dagger` checkpoint's
+/// weights and the frozen tower whose tokens are cached.
+fn aggregate_key(
+    a: &TrainArgs,
+    cfg: &TrackVlaConfig,
+    copts: &CollectOptions,
+    tower: &crate::model::TrackVla,
+) -> anyhow::Result<serde_json::Value> {
+    let named: Vec<(String, candle_core::Tensor)> = crate::train::pretrain::tower_vars(tower)?
+        .into_iter()
+        .map(|(k, v)| (k, v.as_tensor().clone()))
+        .collect();
+    let dagger = a
+        .dagger
+        .iter()
+        .map(|d| {
+            Ok(serde_json::json!({
+                "name": d.file_name().map(|n| n.to_string_lossy().into_owned()),
+                "hash": crate::train::drives::checkpoint_hash(d)?,
+            }))
+        })
+        .collect::<crate::error::Result<Vec<_>>>()?;
+    Ok(serde_json::json!({
+        "tower": crate::train::aggregate::tensors_hash(&named)?,
+        "vision": cfg.vision, "pooling": cfg.pooling, "history_frames": cfg.history_frames,
+        "tasks": copts.tasks, "episodes": copts.episodes, "seed": copts.seed,
+        "max_steps": copts.max_steps, "perturb": copts.perturb, "teacher": copts.teacher,
+        "vqa_frames": copts.vqa_frames, "track_stride": copts.track_stride,
+        "vqa_stride": copts.vqa_stride, "val_episodes": a.val_episodes,
+        "dagger": dagger, "dagger_episodes": a.dagger_episodes, "dagger_beta": a.dagger_beta,
+    }))
+}
+
+/// Steps per driver block of a DAgger episode (in the drive cache's key too).
+const DAGGER_BLOCK: usize = 10;
+
+/// Runs the whole training recipe.
+pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
+    let t_start = Instant::now();
+    let mut cfg = match TrackVlaConfig::preset(&a.config) {
+        Some(c) => c,
+        None => TrackVlaConfig::from_file(std::path::Path::new(&a.config))?,
+    };
+    let opts = LoadOptions {
+        seed: a.seed,
+        ..Default::default()
+    };
+    // The vision tower is the first stage drawn from the seeded generator, so
+    // this collection model and the trained model share its frozen weights.
+    let preset_tok =
+        tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let collector = load_for_training(cfg.clone(), preset_tok, &opts)?;
+    let grid = cfg.pooling.fine_grid;
+    let copts = CollectOptions {
+        tasks: a.tasks.clone(),
+        episodes: a.episodes,
+        seed: a.seed,
+        max_steps: a.max_steps,
+        perturb: a.perturb,
+        teacher: a.teacher,
+        vqa_frames: a.vqa_frames.min(cfg.history_frames),
+        ..Default::default()
+    };
+    // A reused tower is loaded first, so that the aggregate cache's key names it.
+    if let Some(dir) = &a.tower {
+        let n = crate::train::pretrain::load_tower(&dir.join("model.safetensors"), &collector)
+            .with_context(|| format!("loading the tower of {}", dir.display()))?;
+        tracing::info!(from = %dir.display(), tensors = n, "reusing a pre-trained tower");
+    }
+    let cache = match &a.data_cache {
+        Some(dir) => Some((dir, aggregate_key(&a, &cfg, &copts, &collector)?)),
+        None => None,
+    };
+    let cached = match &cache {
+        Some((dir, key)) => crate::train::aggregate::load(dir, key, collector.dtype())?,
+        None => None,
+    };
+    let (mut data, val, cached_banks) = match cached {
+        Some(agg) => {
+            tracing::info!(dir = ?a.data_cache, "loaded the cached aggregate and its tokens");
+            (agg.data, agg.val, Some((agg.bank, agg.val_bank)))
+        }
+        None => {
+            let (d, v) = collect_aggregate(&a, &cfg, grid, &copts)?;
+            (d, v, None)
+        }
+    };
     tracing::info!(
-        frames = data.crops.len(),
+        frames = data.labels.len(),
         track = data.track.len(),
         vqa = data.vqa.len(),
         val_track = val.track.len(),
@@ -553,11 +630,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     // Vision tower pre-training on the collected frames, then frozen.
     std::fs::create_dir_all(&a.out)?;
     let mut pre_rows = Vec::new();
-    if let Some(dir) = &a.tower {
-        let n = crate::train::pretrain::load_tower(&dir.join("model.safetensors"), &collector)
-            .with_context(|| format!("loading the tower of {}", dir.display()))?;
-        tracing::info!(from = %dir.display(), tensors = n, "reusing a pre-trained tower");
-    } else if a.pretrain_steps > 0 {
+    if a.tower.is_none() && a.pretrain_steps > 0 {
         let bar = progress(a.pretrain_steps, "pretrain", "steps");
         let popts = PretrainOptions {
             steps: a.pretrain_steps,
@@ -643,8 +716,20 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         tracing::info!(from = %dir.display(), set = n, of = vars.len(), "initialised from a checkpoint");
     }
     drop(collector);
-    let mut bank = encode_frames(&model, &data.crops, 32)?;
-    let mut val_bank = encode_frames(&model, &val.crops, 32)?;
+    let (mut bank, mut val_bank) = match cached_banks {
+        Some(banks) => banks,
+        None => {
+            let bank = encode_frames(&model, &data.crops, 32)?;
+            let val_bank = encode_frames(&model, &val.crops, 32)?;
+            if let Some((dir, key)) = &cache {
+                crate::train::aggregate::save(dir, key, (&data, &bank), (&val, &val_bank))?;
+                tracing::info!(dir = %dir.display(), "cached the aggregate and its tokens");
+            }
+            (bank, val_bank)
+        }
+    };
+    // The crops are in the banks now.
+    data.crops = Vec::new();
     if a.oracle_tokens {
         let c = cfg.vision.hidden_size;
         for (b, labels) in [(&mut bank, &data.labels), (&mut val_bank, &val.labels)] {

@@ -6,6 +6,7 @@
 //! frame's pooled tokens are computed once and cached in a [`FrameBank`];
 //! the projector, the LLM and the action head are trained.
 
+pub mod aggregate;
 pub mod cli;
 pub mod data;
 pub mod drives;
@@ -72,7 +73,7 @@ impl FrameBank {
 
 /// One tracking sample: frames (ids in the bank, oldest first), instruction,
 /// and the expert's waypoints at the current frame.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct TrackItem {
     pub history: Vec<usize>,
     pub current: usize,
@@ -109,7 +110,7 @@ pub fn repeat_choice_samples(
 }
 
 /// One recognition sample: frames, a question and its answer.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct VqaItem {
     pub frames: Vec<usize>,
     pub question: String,

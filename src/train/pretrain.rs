@@ -27,7 +27,7 @@ use crate::sim::people::{Appearance, Gender, NamedColor};
 pub const TOWER_PREFIX: &str = "model.vision_tower.";
 
 /// What the labels say about one person seen in a frame.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PersonLabel {
     pub shirt: u8,
     pub pants: u8,
