@@ -909,15 +909,13 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     };
     let (drawn, crowded) =
         crate::train::repeat_choice_samples(&data.track, &data.labels, a.choice_repeat);
-    if a.choice_repeat > 1 {
-        tracing::info!(
-            crowded,
-            of = data.track.len(),
-            repeat = a.choice_repeat,
-            drawn_from = drawn.len(),
-            "samples with two or more people in view repeated"
-        );
-    }
+    tracing::info!(
+        crowded,
+        of = data.track.len(),
+        repeat = a.choice_repeat,
+        drawn_from = drawn.len(),
+        "tracking samples with two or more people in view (--choice-repeat)"
+    );
     let bar = progress(a.steps, "train", "steps");
     let deadline = t_start + Duration::from_secs_f64(a.minutes * 60.0);
     let rows = train(

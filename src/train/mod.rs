@@ -84,8 +84,8 @@ pub struct TrackItem {
 /// The tracking samples with every one whose current frame shows two or
 /// more people (`labels` by frame id) repeated `repeat` times, so that a
 /// uniform draw over the result sees them `repeat` times as often; returns
-/// the samples and how many were repeated. `repeat` ≤ 1 keeps the draw
-/// uniform (SPEC's recipe).
+/// the samples and how many show two or more people. `repeat` ≤ 1 keeps the
+/// draw uniform (SPEC's recipe).
 pub fn repeat_choice_samples(
     track: &[TrackItem],
     labels: &[pretrain::FrameLabels],
@@ -97,13 +97,8 @@ pub fn repeat_choice_samples(
         let crowd = labels
             .get(t.current)
             .is_some_and(|l| l.people_in_view() >= 2);
-        let n = match crowd && repeat > 1 {
-            true => {
-                chosen += 1;
-                repeat
-            }
-            false => 1,
-        };
+        chosen += usize::from(crowd);
+        let n = if crowd { repeat.max(1) } else { 1 };
         out.extend(std::iter::repeat_n(t, n).cloned());
     }
     (out, chosen)
@@ -1099,8 +1094,8 @@ mod choice_tests {
         assert_eq!(chosen, 1);
         let names: Vec<usize> = out.iter().map(|t| t.current).collect();
         assert_eq!(names, vec![0, 1, 2, 2, 2, 7]);
-        let (same, none) = repeat_choice_samples(&track, &l, 1);
-        assert_eq!((same.len(), none), (4, 0));
+        let (same, counted) = repeat_choice_samples(&track, &l, 1);
+        assert_eq!((same.len(), counted), (4, 1));
     }
 }
 
