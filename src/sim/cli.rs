@@ -250,12 +250,6 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     };
     let results = evaluate(&batch, &make, &on_done)?;
     pb.finish_and_clear();
-    {
-        use std::io::Write;
-        let mut f = out.lock().unwrap_or_else(|e| e.into_inner());
-        f.flush()
-            .with_context(|| format!("writing {}", jsonl.display()))?;
-    }
     let metrics: Vec<_> = results.iter().map(|r| r.metrics).collect();
     let s = Summary::of(&metrics);
     let n = results.len().max(1) as f64;

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::train::data::Collected;
+use crate::train::drives::{bad, f32_values};
 use crate::train::pretrain::{FrameLabels, PersonLabel};
 use crate::train::{FrameBank, TrackItem, VqaItem};
 
@@ -52,13 +53,6 @@ pub struct Aggregate {
     pub val: Collected,
     pub bank: FrameBank,
     pub val_bank: FrameBank,
-}
-
-fn bad(path: &Path, message: impl std::fmt::Display) -> Error {
-    Error::Weights {
-        file: path.display().to_string(),
-        message: message.to_string(),
-    }
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
@@ -220,10 +214,7 @@ fn floats(
             ),
         ));
     }
-    Ok(t.data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect())
+    Ok(f32_values(t.data()))
 }
 
 fn shape_of(st: &safetensors::SafeTensors, path: &Path, name: &str) -> Result<Vec<usize>> {

@@ -58,11 +58,20 @@ struct EpisodeMeta {
     student_err_sum: f64,
 }
 
-fn bad(path: &Path, message: impl std::fmt::Display) -> Error {
+/// A cache file at `path` that cannot be used, and why.
+pub(crate) fn bad(path: &Path, message: impl std::fmt::Display) -> Error {
     Error::Weights {
         file: path.display().to_string(),
         message: message.to_string(),
     }
+}
+
+/// Little-endian f32 bytes (a safetensors F32 tensor's data) as values.
+pub(crate) fn f32_values(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 /// Writes `drives` under `key` to `path` (its folder created).
@@ -146,11 +155,7 @@ pub fn load(path: &Path, key: &DriveKey) -> Result<Option<Vec<Drive>>> {
     if plans.dtype() != safetensors::Dtype::F32 {
         return Err(bad(path, "`plans` is not f32"));
     }
-    let values: Vec<f32> = plans
-        .data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
+    let values = f32_values(plans.data());
     let total: usize = episodes.iter().map(|e| e.steps * e.waypoints * 3).sum();
     if total != values.len() {
         return Err(bad(

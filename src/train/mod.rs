@@ -92,16 +92,16 @@ pub fn repeat_choice_samples(
     repeat: usize,
 ) -> (Vec<TrackItem>, usize) {
     let mut out = Vec::with_capacity(track.len());
-    let mut chosen = 0;
+    let mut crowded = 0;
     for t in track {
         let crowd = labels
             .get(t.current)
             .is_some_and(|l| l.people_in_view() >= 2);
-        chosen += usize::from(crowd);
+        crowded += usize::from(crowd);
         let n = if crowd { repeat.max(1) } else { 1 };
         out.extend(std::iter::repeat_n(t, n).cloned());
     }
-    (out, chosen)
+    (out, crowded)
 }
 
 /// One recognition sample: frames, a question and its answer.
