@@ -198,11 +198,16 @@ impl Attention {
         let q = q.to_dtype(DType::F32)?;
         let k = k.to_dtype(DType::F32)?;
         let v = v.to_dtype(DType::F32)?;
-        let mut att = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        if let Some(m) = mask {
-            att = att.broadcast_add(m)?;
-        }
-        let att = ops::softmax_last_dim(&att)?;
+        // Training scales q (L·hd values) rather than the scores (L² values):
+        // one pass fewer forward and backward over the largest tensor.
+        let att = match q.track_op() {
+            true => (q / (hd as f64).sqrt())?.matmul(&k.t()?)?,
+            false => (q.matmul(&k.t()?)? / (hd as f64).sqrt())?,
+        };
+        let att = match mask {
+            Some(m) => ops::masked_softmax(&att, m)?,
+            None => ops::softmax_last_dim(&att)?,
+        };
         let y = att
             .matmul(&v.contiguous()?)?
             .to_dtype(in_dtype)?

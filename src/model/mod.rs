@@ -6,6 +6,7 @@
 
 pub mod action_head;
 pub mod diffusion;
+pub mod fused;
 pub mod llama;
 pub mod loader;
 pub mod ops;

@@ -6,6 +6,7 @@
 
 use candle_core::{Module, Tensor, D};
 
+use super::fused;
 use crate::error::Result;
 use crate::weights::{Init, Vb};
 
@@ -15,10 +16,26 @@ fn tracked(ts: &[&Tensor]) -> bool {
 
 /// Softmax over the last dimension.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if tracked(&[x]) {
-        Ok(candle_nn::ops::softmax(x, D::Minus1)?)
-    } else {
+    if !tracked(&[x]) {
         Ok(candle_nn::ops::softmax_last_dim(x)?)
+    } else if fused::eligible(x) {
+        Ok(fused::softmax_last_dim(x)?)
+    } else {
+        Ok(candle_nn::ops::softmax(x, D::Minus1)?)
+    }
+}
+
+/// Attention probabilities `softmax(scores + mask)`: `scores` `(B, H, Lq, Lk)`,
+/// additive `mask` broadcastable to it (fused when it is `(B, 1, Lq, Lk)`).
+pub fn masked_softmax(scores: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let batched = match (scores.dims(), mask.dims()) {
+        ([b, _, q, k], [mb, 1, mq, mk]) => (b, q, k) == (mb, mq, mk),
+        _ => false,
+    };
+    if batched && tracked(&[scores]) && fused::eligible(scores) {
+        Ok(fused::masked_softmax(scores, mask)?)
+    } else {
+        softmax_last_dim(&scores.broadcast_add(mask)?)
     }
 }
 
@@ -102,7 +119,9 @@ impl RmsNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if tracked(&[x, &self.weight]) {
+        if tracked(&[x, &self.weight]) && fused::eligible(x) && fused::eligible(&self.weight) {
+            Ok(fused::rms_norm(x, &self.weight, self.eps as f32)?)
+        } else if tracked(&[x, &self.weight]) {
             Ok(candle_nn::ops::rms_norm_slow(
                 x,
                 &self.weight,
