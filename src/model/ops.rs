@@ -1,8 +1,10 @@
 //! Normalisation, softmax and rotary ops that pick candle's fused kernels for
-//! inference and differentiable compositions of basic ops when gradients are
-//! tracked. candle 0.11's fused `softmax_last_dim`, `layer_norm`, `rms_norm`
-//! and `rope` have no backward pass: with them a training step silently
-//! stops the gradient. The two paths compute the same function (tested).
+//! inference and, when gradients are tracked, our fused CPU kernels with a
+//! backward (`fused`: softmax, RMSNorm) or differentiable compositions of
+//! basic ops (layer norm, rope, anything off the CPU). candle 0.11's fused
+//! `softmax_last_dim`, `layer_norm`, `rms_norm` and `rope` have no backward
+//! pass: with them a training step silently stops the gradient. The paths
+//! compute the same function (tested).
 
 use candle_core::{Module, Tensor, D};
 
