@@ -182,6 +182,24 @@ impl Attention {
             }
             *cache = Some((k.clone(), v.clone()));
         }
+        let y = match q.track_op() {
+            true => self.grouped_attention(&q, &k, &v, mask)?,
+            false => self.expanded_attention(&q, &k, &v, mask)?,
+        };
+        let y = y.transpose(1, 2)?.reshape((b, l, self.heads * hd))?;
+        self.o_proj.forward(&y)
+    }
+
+    /// Inference: k and v repeated to every query head; q `(B, H, L, hd)`,
+    /// k / v `(B, KV, T, hd)` → `(B, H, L, hd)` in q's dtype.
+    fn expanded_attention(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (b, _, _, hd) = q.dims4()?;
         let rep = self.heads / self.kv_heads;
         let (k, v) = if rep > 1 {
             let t = k.dim(2)?;
@@ -190,30 +208,52 @@ impl Attention {
                     .expand((b, self.kv_heads, rep, t, hd))?
                     .reshape((b, self.heads, t, hd))?)
             };
-            (expand(&k)?, expand(&v)?)
+            (expand(k)?, expand(v)?)
         } else {
-            (k, v)
+            (k.clone(), v.clone())
         };
         let in_dtype = q.dtype();
         let q = q.to_dtype(DType::F32)?;
         let k = k.to_dtype(DType::F32)?;
         let v = v.to_dtype(DType::F32)?;
-        // Training scales q (L·hd values) rather than the scores (L² values):
-        // one pass fewer forward and backward over the largest tensor.
-        let att = match q.track_op() {
-            true => (q / (hd as f64).sqrt())?.matmul(&k.t()?)?,
-            false => (q.matmul(&k.t()?)? / (hd as f64).sqrt())?,
-        };
+        let att = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
         let att = match mask {
             Some(m) => ops::masked_softmax(&att, m)?,
             None => ops::softmax_last_dim(&att)?,
         };
-        let y = att
-            .matmul(&v.contiguous()?)?
-            .to_dtype(in_dtype)?
-            .transpose(1, 2)?
-            .reshape((b, l, self.heads * hd))?;
-        self.o_proj.forward(&y)
+        Ok(att.matmul(&v.contiguous()?)?.to_dtype(in_dtype)?)
+    }
+
+    /// Training: the same function with the query heads of one kv head
+    /// stacked along the rows (`(B, KV, rep·L, hd)`, a free reshape), so k and
+    /// v are neither copied per head forward nor summed back per head
+    /// backward, and q is scaled instead of the L² scores.
+    fn grouped_attention(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (b, _, l, hd) = q.dims4()?;
+        let (kv, rep) = (self.kv_heads, self.heads / self.kv_heads);
+        let t = k.dim(2)?;
+        let in_dtype = q.dtype();
+        let q = (q.to_dtype(DType::F32)? / (hd as f64).sqrt())?
+            .contiguous()?
+            .reshape((b, kv, rep * l, hd))?;
+        let k = k.to_dtype(DType::F32)?;
+        let v = v.to_dtype(DType::F32)?.contiguous()?;
+        let att = q.matmul(&k.t()?)?.reshape((b, self.heads, l, t))?;
+        let att = match mask {
+            Some(m) => ops::masked_softmax(&att, m)?,
+            None => ops::softmax_last_dim(&att)?,
+        };
+        Ok(att
+            .reshape((b, kv, rep * l, t))?
+            .matmul(&v)?
+            .reshape((b, self.heads, l, hd))?
+            .to_dtype(in_dtype)?)
     }
 }
 
