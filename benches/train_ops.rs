@@ -9,25 +9,17 @@ use std::time::Duration;
 
 use candle_core::{Device, Tensor, Var, D};
 use criterion::{criterion_group, criterion_main, Criterion};
-use trackvla::model::fused;
+use trackvla::model::{fused, llama};
 
 fn var(shape: &[usize]) -> Var {
     let t = Tensor::randn(0f32, 1.0, shape, &Device::Cpu).expect("randn");
     Var::from_tensor(&t).expect("var")
 }
 
-/// Left padding by sequence index, causal (the training batches' mask).
-fn mask(b: usize, l: usize) -> Tensor {
-    let mut v = Vec::with_capacity(b * l * l);
-    for p in 0..b {
-        for i in 0..l {
-            for j in 0..l {
-                let ok = j <= i && (j >= p || j == i);
-                v.push(if ok { 0f32 } else { f32::NEG_INFINITY });
-            }
-        }
-    }
-    Tensor::from_vec(v, (b, 1, l, l), &Device::Cpu).expect("mask")
+/// The backward pass of `y`, each element weighted by its own upstream gradient.
+fn fwd_bwd(y: Tensor, up: &Tensor) {
+    let loss = (y * up).expect("mul").sum_all().expect("sum");
+    loss.backward().expect("bwd");
 }
 
 fn train_ops(c: &mut Criterion) {
@@ -37,57 +29,36 @@ fn train_ops(c: &mut Criterion) {
     g.warm_up_time(Duration::from_millis(500));
     g.measurement_time(Duration::from_secs(4));
     let x = var(&[b, h, l, l]);
-    let m = mask(b, l);
+    // Sequence i left-padded by i tokens, as in a training batch.
+    let pads: Vec<usize> = (0..b).collect();
+    let m = llama::left_padded_mask(&pads, l, &Device::Cpu).expect("mask");
     let up = Tensor::randn(0f32, 1.0, (b, h, l, l), &Device::Cpu).expect("randn");
+    let x = x.as_tensor();
     g.bench_function("masked softmax fwd+bwd composed", |bn| {
         bn.iter(|| {
-            let y =
-                candle_nn::ops::softmax(&x.as_tensor().broadcast_add(&m).expect("add"), D::Minus1)
-                    .expect("softmax");
-            (y * &up)
-                .expect("mul")
-                .sum_all()
-                .expect("sum")
-                .backward()
-                .expect("bwd")
+            let s = x.broadcast_add(&m).expect("add");
+            fwd_bwd(
+                candle_nn::ops::softmax(&s, D::Minus1).expect("softmax"),
+                &up,
+            )
         })
     });
     g.bench_function("masked softmax fwd+bwd fused", |bn| {
-        bn.iter(|| {
-            let y = fused::masked_softmax(x.as_tensor(), &m).expect("softmax");
-            (y * &up)
-                .expect("mul")
-                .sum_all()
-                .expect("sum")
-                .backward()
-                .expect("bwd")
-        })
+        bn.iter(|| fwd_bwd(fused::masked_softmax(x, &m).expect("softmax"), &up))
     });
-    let hx = var(&[b, l, d]);
-    let w = var(&[d]);
+    let (hx, w) = (var(&[b, l, d]), var(&[d]));
+    let (hx, w) = (hx.as_tensor(), w.as_tensor());
     let uph = Tensor::randn(0f32, 1.0, (b, l, d), &Device::Cpu).expect("randn");
     g.bench_function("rms norm fwd+bwd composed", |bn| {
         bn.iter(|| {
-            let y =
-                candle_nn::ops::rms_norm_slow(hx.as_tensor(), w.as_tensor(), 1e-5).expect("rms");
-            (y * &uph)
-                .expect("mul")
-                .sum_all()
-                .expect("sum")
-                .backward()
-                .expect("bwd")
+            fwd_bwd(
+                candle_nn::ops::rms_norm_slow(hx, w, 1e-5).expect("rms"),
+                &uph,
+            )
         })
     });
     g.bench_function("rms norm fwd+bwd fused", |bn| {
-        bn.iter(|| {
-            let y = fused::rms_norm(hx.as_tensor(), w.as_tensor(), 1e-5).expect("rms");
-            (y * &uph)
-                .expect("mul")
-                .sum_all()
-                .expect("sum")
-                .backward()
-                .expect("bwd")
-        })
+        bn.iter(|| fwd_bwd(fused::rms_norm(hx, w, 1e-5).expect("rms"), &uph))
     });
     g.finish();
 }

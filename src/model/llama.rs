@@ -7,6 +7,7 @@ use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Embedding, Linear};
 
+use crate::model::fused;
 use crate::model::ops::{self, RmsNorm};
 
 use crate::config::LlmConfig;
@@ -216,11 +217,7 @@ impl Attention {
         let q = q.to_dtype(DType::F32)?;
         let k = k.to_dtype(DType::F32)?;
         let v = v.to_dtype(DType::F32)?;
-        let att = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        let att = match mask {
-            Some(m) => ops::masked_softmax(&att, m)?,
-            None => ops::softmax_last_dim(&att)?,
-        };
+        let att = probs(&(q.matmul(&k.t()?)? / (hd as f64).sqrt())?, mask)?;
         Ok(att.matmul(&v.contiguous()?)?.to_dtype(in_dtype)?)
     }
 
@@ -244,16 +241,24 @@ impl Attention {
             .reshape((b, kv, rep * l, hd))?;
         let k = k.to_dtype(DType::F32)?;
         let v = v.to_dtype(DType::F32)?.contiguous()?;
-        let att = q.matmul(&k.t()?)?.reshape((b, self.heads, l, t))?;
-        let att = match mask {
-            Some(m) => ops::masked_softmax(&att, m)?,
-            None => ops::softmax_last_dim(&att)?,
+        let fits =
+            mask.is_none_or(|m| fused::eligible(m) && fused::mask_fits(&[b, self.heads, l, t], m));
+        let y = if fused::eligible(&q) && fits {
+            fused::attention(&q, &k, &v, mask, self.heads)?
+        } else {
+            let att = probs(&q.matmul(&k.t()?)?.reshape((b, self.heads, l, t))?, mask)?;
+            att.reshape((b, kv, rep * l, t))?.matmul(&v)?
         };
-        Ok(att
-            .reshape((b, kv, rep * l, t))?
-            .matmul(&v)?
-            .reshape((b, self.heads, l, hd))?
-            .to_dtype(in_dtype)?)
+        Ok(y.reshape((b, self.heads, l, hd))?.to_dtype(in_dtype)?)
+    }
+}
+
+/// Attention probabilities from scaled scores `(B, H, L, T)` and an optional
+/// additive mask.
+fn probs(scores: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    match mask {
+        Some(m) => ops::masked_softmax(scores, m),
+        None => ops::softmax_last_dim(scores),
     }
 }
 
@@ -274,8 +279,13 @@ impl Mlp {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let g = candle_nn::ops::silu(&self.gate_proj.forward(x)?)?;
-        self.down_proj.forward(&(g * self.up_proj.forward(x)?)?)
+        let (g, u) = (self.gate_proj.forward(x)?, self.up_proj.forward(x)?);
+        let tracked = g.track_op() || u.track_op();
+        let y = match tracked && fused::eligible(&g) && fused::eligible(&u) {
+            true => fused::swiglu(&g, &u)?,
+            false => (candle_nn::ops::silu(&g)? * u)?,
+        };
+        self.down_proj.forward(&y)
     }
 }
 
@@ -536,17 +546,7 @@ impl Llama {
                 limit: self.cfg.max_position_embeddings,
             });
         }
-        let mut v = Vec::with_capacity(b * l * l);
-        for &p in pads {
-            for i in 0..l {
-                for j in 0..l {
-                    // Causal; pad keys hidden from real queries; pad queries see only themselves.
-                    let ok = j <= i && (j >= p || j == i);
-                    v.push(if ok { 0f32 } else { f32::NEG_INFINITY });
-                }
-            }
-        }
-        let mask = Tensor::from_vec(v, (b, 1, l, l), x.device())?;
+        let mask = left_padded_mask(pads, l, x.device())?;
         self.forward_masked(x, None, Some(&mask))
     }
 
@@ -639,6 +639,25 @@ impl Llama {
         }
         Ok(out)
     }
+}
+
+/// Additive mask `(B, 1, L, L)` for left-padded sequences (sequence b starts
+/// at `pads[b]`): causal, padding keys hidden from real queries, and a padding
+/// query sees only itself (so its softmax stays finite).
+pub fn left_padded_mask(pads: &[usize], l: usize, device: &Device) -> Result<Tensor> {
+    let mut v = Vec::with_capacity(pads.len() * l * l);
+    for &p in pads {
+        for i in 0..l {
+            v.extend((0..l).map(|j| {
+                if j <= i && (j >= p || j == i) {
+                    0f32
+                } else {
+                    f32::NEG_INFINITY
+                }
+            }));
+        }
+    }
+    Ok(Tensor::from_vec(v, (pads.len(), 1, l, l), device)?)
 }
 
 /// Additive causal mask `(L, pos+L)`: 0 where key ≤ query position, −∞ after.

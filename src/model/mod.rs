@@ -314,25 +314,31 @@ impl TrackVla {
             true => None,
             false => Some(self.llm.embed(&ids)?),
         };
-        let (mut vrow, mut trow, mut vk) = (0usize, 0usize, 0usize);
-        let mut parts = Vec::with_capacity(prompt.pieces.len());
+        // One gather of the rows of [text; visual] in prompt order: one graph
+        // node, where a narrow per piece would cost training a full-size
+        // gradient buffer per piece.
+        let (mut vrow, mut trow, mut vk) = (ids.len(), 0usize, 0usize);
+        let mut order: Vec<u32> = Vec::new();
         for p in &prompt.pieces {
-            match (p, &text, &projected) {
-                (Piece::Text(t), _, _) if t.is_empty() => {}
-                (Piece::Text(t), Some(all), _) => {
-                    parts.push(all.narrow(0, trow, t.len())?);
-                    trow += t.len();
-                }
-                (Piece::Visual(_), _, Some(all)) => {
-                    let n = visual[vk].dim(0)?;
-                    parts.push(all.narrow(0, vrow, n)?);
-                    vrow += n;
+            let (from, n) = match p {
+                Piece::Text(t) => (&mut trow, t.len()),
+                Piece::Visual(_) => {
+                    let n = visual.get(vk).map_or(Ok(0), |v| v.dim(0))?;
                     vk += 1;
+                    (&mut vrow, n)
                 }
-                _ => return Err(Error::Invalid("prompt piece without embeddings".into())),
-            }
+            };
+            order.extend((*from..*from + n).map(|i| i as u32));
+            *from += n;
         }
-        Ok(Tensor::cat(&parts, 0)?)
+        let rows = match (text, projected) {
+            (Some(t), Some(v)) => Tensor::cat(&[&t, &v], 0)?,
+            (Some(t), None) => t,
+            (None, Some(v)) => v,
+            (None, None) => return Err(Error::Invalid("empty prompt".into())),
+        };
+        let n = order.len();
+        Ok(rows.index_select(&Tensor::from_vec(order, n, rows.device())?, 0)?)
     }
 
     /// Draws the anchor noise `(M, Nw, 3)`.

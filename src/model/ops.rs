@@ -28,13 +28,12 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 }
 
 /// Attention probabilities `softmax(scores + mask)`: `scores` `(B, H, Lq, Lk)`,
-/// additive `mask` broadcastable to it (fused when it is `(B, 1, Lq, Lk)`).
+/// additive `mask` broadcastable to it (fused when it is `(B, 1, Lq, Lk)`,
+/// `(1, 1, Lq, Lk)` or `(Lq, Lk)`).
 pub fn masked_softmax(scores: &Tensor, mask: &Tensor) -> Result<Tensor> {
-    let batched = match (scores.dims(), mask.dims()) {
-        ([b, _, q, k], [mb, 1, mq, mk]) => (b, q, k) == (mb, mq, mk),
-        _ => false,
-    };
-    if batched && tracked(&[scores]) && fused::eligible(scores) {
+    let fits =
+        fused::eligible(scores) && fused::eligible(mask) && fused::mask_fits(scores.dims(), mask);
+    if tracked(&[scores]) && fits {
         Ok(fused::masked_softmax(scores, mask)?)
     } else {
         softmax_last_dim(&scores.broadcast_add(mask)?)
