@@ -1,7 +1,9 @@
 //! The fused training kernels (`model::fused`) against the differentiable
 //! compositions they replace, forward + backward, side by side in one run, on
 //! a quarter of a tracking batch's attention scores (8 sequences × 4 heads ×
-//! 276 tokens) and its hidden states (8 × 276 × 128).
+//! 276 tokens), its hidden states (8 × 276 × 128) and MLP gates (8 × 276 × 352).
+//! The "composed" attention already uses the fused softmax: what is measured
+//! is the single graph node.
 //!
 //! `cargo bench --bench train_ops`
 
@@ -59,6 +61,46 @@ fn train_ops(c: &mut Criterion) {
     });
     g.bench_function("rms norm fwd+bwd fused", |bn| {
         bn.iter(|| fwd_bwd(fused::rms_norm(hx, w, 1e-5).expect("rms"), &uph))
+    });
+    // The grouped attention of one layer: 2 kv heads × 2 query heads, head size 32.
+    let (kv, r, hd) = (2, 2, 32);
+    let (q, k, v) = (
+        var(&[b, kv, r * l, hd]),
+        var(&[b, kv, l, hd]),
+        var(&[b, kv, l, hd]),
+    );
+    let (q, k, v) = (q.as_tensor(), k.as_tensor(), v.as_tensor());
+    let upa = Tensor::randn(0f32, 1.0, (b, kv, r * l, hd), &Device::Cpu).expect("randn");
+    g.bench_function("attention fwd+bwd composed", |bn| {
+        bn.iter(|| {
+            let s = q.matmul(&k.t().expect("t")).expect("qk");
+            let s = s.reshape((b, kv * r, l, l)).expect("reshape");
+            let p = fused::masked_softmax(&s, &m).expect("softmax");
+            let p = p.reshape((b, kv, r * l, l)).expect("reshape");
+            fwd_bwd(p.matmul(v).expect("pv"), &upa)
+        })
+    });
+    g.bench_function("attention fwd+bwd fused", |bn| {
+        bn.iter(|| {
+            fwd_bwd(
+                fused::attention(q, k, v, Some(&m), kv * r).expect("attention"),
+                &upa,
+            )
+        })
+    });
+    let (gt, ut) = (var(&[b, l, 352]), var(&[b, l, 352]));
+    let (gt, ut) = (gt.as_tensor(), ut.as_tensor());
+    let upm = Tensor::randn(0f32, 1.0, (b, l, 352), &Device::Cpu).expect("randn");
+    g.bench_function("swiglu fwd+bwd composed", |bn| {
+        bn.iter(|| {
+            fwd_bwd(
+                (candle_nn::ops::silu(gt).expect("silu") * ut).expect("mul"),
+                &upm,
+            )
+        })
+    });
+    g.bench_function("swiglu fwd+bwd fused", |bn| {
+        bn.iter(|| fwd_bwd(fused::swiglu(gt, ut).expect("swiglu"), &upm))
     });
     g.finish();
 }

@@ -103,7 +103,7 @@ fn exp_nonpos(x: f32) -> f32 {
     let p = p * r + 8.333_452e-3;
     let p = p * r + 4.166_579_6e-2;
     let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 5.000_000_1e-1;
+    let p = p * r + 0.5;
     let e = p * r * r + r + 1.0;
     // n + 127 in [1, 127]: a normal power of two.
     let scale = f32::from_bits(nr.to_bits().wrapping_sub(0x4B40_0000).wrapping_add(127) << 23);
