@@ -272,6 +272,20 @@ pub fn masked_softmax(scores: &Tensor, mask: &Tensor) -> candle_core::Result<Ten
         .apply_op2(&mask.contiguous()?, MaskedSoftmax)
 }
 
+/// The gradients of `a` and `b` from a one-pass backward op that wrote them
+/// one after the other.
+fn split_grads(
+    both: &Tensor,
+    a: &Tensor,
+    b: &Tensor,
+) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    let both = both.flatten_all()?;
+    let n = a.elem_count();
+    let ga = both.narrow(0, 0, n)?.reshape(a.shape())?;
+    let gb = both.narrow(0, n, b.elem_count())?.reshape(b.shape())?;
+    Ok((Some(ga), Some(gb)))
+}
+
 /// y = x / sqrt(mean(x²) + eps) ⊙ w over the last dim.
 struct RmsNorm {
     eps: f32,
@@ -313,17 +327,13 @@ impl CustomOp2 for RmsNorm {
         _y: &Tensor,
         g: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let d = w.elem_count();
-        let rows = x.elem_count() / d.max(1);
         // One pass: the rows of dx, then dw as one more row.
         let both = x.contiguous()?.apply_op3_no_bwd(
             w,
             &g.contiguous()?,
             &RmsNormGrad { eps: self.eps },
         )?;
-        let dx = both.narrow(0, 0, rows)?.reshape(x.shape())?;
-        let dw = both.narrow(0, rows, 1)?.reshape(w.shape())?;
-        Ok((Some(dx), Some(dw)))
+        split_grads(&both, x, w)
     }
 }
 
@@ -435,14 +445,11 @@ impl CustomOp2 for SwiGlu {
         _y: &Tensor,
         dy: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let n = g.elem_count();
         // One pass: dg's values, then du's.
         let both =
             g.contiguous()?
                 .apply_op3_no_bwd(&u.contiguous()?, &dy.contiguous()?, &SwiGluGrad)?;
-        let dg = both.narrow(0, 0, n)?.reshape(g.shape())?;
-        let du = both.narrow(0, n, n)?.reshape(u.shape())?;
-        Ok((Some(dg), Some(du)))
+        split_grads(&both, g, u)
     }
 }
 
