@@ -224,7 +224,8 @@ impl Attention {
     /// Training: the same function with the query heads of one kv head
     /// stacked along the rows (`(B, KV, rep·L, hd)`, a free reshape), so k and
     /// v are neither copied per head forward nor summed back per head
-    /// backward, and q is scaled instead of the L² scores.
+    /// backward, and q is scaled instead of the L² scores. In f32 on the CPU
+    /// the scores, softmax and values are one graph node (`fused::attention`).
     fn grouped_attention(
         &self,
         q: &Tensor,
