@@ -602,6 +602,23 @@ mod tests {
             .unwrap()
     }
 
+    /// `v`'s gradients in two stores agree within `tol` of the largest entry (or 1).
+    fn assert_grad_close(
+        gf: &candle_core::backprop::GradStore,
+        gc: &candle_core::backprop::GradStore,
+        v: &Var,
+        tol: f32,
+    ) {
+        let (a, b) = (
+            gf.get(v.as_tensor()).unwrap(),
+            gc.get(v.as_tensor()).unwrap(),
+        );
+        let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+        let scale = scale.to_scalar::<f32>().unwrap().max(1.0);
+        let d = max_diff(a, b);
+        assert!(d / scale < tol, "gradient differs by {d}");
+    }
+
     /// A weighted sum so every output element has its own upstream gradient.
     fn weighted(y: &Tensor, seed: u64) -> Tensor {
         let w = randn(y.dims(), seed);
@@ -703,17 +720,7 @@ mod tests {
         let gf = weighted(&fused, 23).backward().unwrap();
         let gc = weighted(&comp, 23).backward().unwrap();
         for x in [&g, &u] {
-            let (a, b) = (
-                gf.get(x.as_tensor()).unwrap(),
-                gc.get(x.as_tensor()).unwrap(),
-            );
-            let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
-            let scale = scale.to_scalar::<f32>().unwrap().max(1.0);
-            assert!(
-                max_diff(a, b) / scale < 1e-5,
-                "gradient differs by {}",
-                max_diff(a, b)
-            );
+            assert_grad_close(&gf, &gc, x, 1e-5);
         }
         assert!(swiglu(g.as_tensor(), &u.as_tensor().narrow(2, 0, 8).unwrap()).is_err());
     }
@@ -783,17 +790,7 @@ mod tests {
         let gf = weighted(&fused, 6).backward().unwrap();
         let gc = weighted(&comp, 6).backward().unwrap();
         for v in [&x, &w] {
-            let (a, b) = (
-                gf.get(v.as_tensor()).unwrap(),
-                gc.get(v.as_tensor()).unwrap(),
-            );
-            let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap();
-            let scale = scale.to_scalar::<f32>().unwrap().max(1.0);
-            assert!(
-                max_diff(a, b) / scale < 1e-4,
-                "gradient differs by {}",
-                max_diff(a, b)
-            );
+            assert_grad_close(&gf, &gc, v, 1e-4);
         }
     }
 
