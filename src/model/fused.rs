@@ -602,6 +602,25 @@ mod tests {
             .unwrap()
     }
 
+    /// `fused` and `comp`, functions of `x`, agree within `tol` and their
+    /// gradients within `gtol` (absolute); returns the fused gradient.
+    fn assert_same(
+        x: &Var,
+        fused: &Tensor,
+        comp: &Tensor,
+        tol: f32,
+        gtol: f32,
+        seed: u64,
+    ) -> Tensor {
+        assert!(max_diff(fused, comp) < tol);
+        let gf = weighted(fused, seed).backward().unwrap();
+        let gc = weighted(comp, seed).backward().unwrap();
+        let a = gf.get(x.as_tensor()).unwrap().clone();
+        let d = max_diff(&a, gc.get(x.as_tensor()).unwrap());
+        assert!(d < gtol, "gradient differs by {d}");
+        a
+    }
+
     /// `v`'s gradients in two stores agree within `tol` of the largest entry (or 1).
     fn assert_grad_close(
         gf: &candle_core::backprop::GradStore,
@@ -638,25 +657,14 @@ mod tests {
         let fused = masked_softmax(x.as_tensor(), &mask).unwrap();
         let comp = candle_nn::ops::softmax(&x.as_tensor().broadcast_add(&mask).unwrap(), D::Minus1)
             .unwrap();
-        assert!(max_diff(&fused, &comp) < 1e-6);
-        let gf = weighted(&fused, 9).backward().unwrap();
-        let gc = weighted(&comp, 9).backward().unwrap();
-        let (a, b) = (
-            gf.get(x.as_tensor()).unwrap(),
-            gc.get(x.as_tensor()).unwrap(),
-        );
-        assert!(
-            max_diff(a, b) < 1e-5,
-            "gradient differs by {}",
-            max_diff(a, b)
-        );
+        let a = assert_same(&x, &fused, &comp, 1e-6, 1e-5, 9);
         // Masked entries get neither probability nor gradient.
         let masked = mask
             .eq(f32::NEG_INFINITY)
             .unwrap()
             .broadcast_as(a.dims())
             .unwrap();
-        let leak = masked.where_cond(a, &a.zeros_like().unwrap()).unwrap();
+        let leak = masked.where_cond(&a, &a.zeros_like().unwrap()).unwrap();
         assert_eq!(
             leak.abs()
                 .unwrap()
@@ -678,14 +686,7 @@ mod tests {
             let comp =
                 candle_nn::ops::softmax(&x.as_tensor().broadcast_add(&mask).unwrap(), D::Minus1)
                     .unwrap();
-            assert!(max_diff(&fused, &comp) < 1e-6);
-            let gf = weighted(&fused, 3).backward().unwrap();
-            let gc = weighted(&comp, 3).backward().unwrap();
-            let d = max_diff(
-                gf.get(x.as_tensor()).unwrap(),
-                gc.get(x.as_tensor()).unwrap(),
-            );
-            assert!(d < 1e-5, "gradient differs by {d}");
+            assert_same(&x, &fused, &comp, 1e-6, 1e-5, 3);
         }
     }
 
@@ -769,14 +770,7 @@ mod tests {
         let x = randn(&[5, 33], 2);
         let fused = softmax_last_dim(x.as_tensor()).unwrap();
         let comp = candle_nn::ops::softmax(x.as_tensor(), D::Minus1).unwrap();
-        assert!(max_diff(&fused, &comp) < 1e-6);
-        let gf = weighted(&fused, 4).backward().unwrap();
-        let gc = weighted(&comp, 4).backward().unwrap();
-        let d = max_diff(
-            gf.get(x.as_tensor()).unwrap(),
-            gc.get(x.as_tensor()).unwrap(),
-        );
-        assert!(d < 1e-5, "gradient differs by {d}");
+        assert_same(&x, &fused, &comp, 1e-6, 1e-5, 4);
     }
 
     #[test]
