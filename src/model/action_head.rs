@@ -3,7 +3,7 @@
 //! [cond, timestep, M noised anchors] that predicts a clean trajectory and a
 //! score per anchor. Names under `model.action_head.`.
 
-use candle_core::{DType, Device, Module, Tensor, D};
+use candle_core::{DType, Device, Tensor, D};
 use candle_nn::Linear;
 
 use crate::model::ops::{self, LayerNorm};
@@ -42,9 +42,10 @@ impl TimestepEmbedder {
             }
         }
         let e = Tensor::from_vec(v, (ts.len(), FREQ_DIM), device)?.to_dtype(dtype)?;
-        Ok(self
-            .fc2
-            .forward(&candle_nn::ops::silu(&self.fc0.forward(&e)?)?)?)
+        ops::linear(
+            &self.fc2,
+            &candle_nn::ops::silu(&ops::linear(&self.fc0, &e)?)?,
+        )
     }
 }
 
@@ -79,9 +80,7 @@ impl Block {
         let (b, l, h) = x.dims3()?;
         let nh = self.heads;
         let hd = h / nh;
-        let qkv = self
-            .qkv
-            .forward(&self.norm1.forward(x)?)?
+        let qkv = ops::linear(&self.qkv, &self.norm1.forward(x)?)?
             .reshape((b, l, 3, nh, hd))?
             .permute((2, 0, 3, 1, 4))?;
         let q = (qkv.get(0)?.contiguous()? * (hd as f64).powf(-0.5))?;
@@ -89,10 +88,11 @@ impl Block {
         let v = qkv.get(2)?.contiguous()?;
         let att = ops::softmax_last_dim(&q.matmul(&k.t()?)?)?;
         let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, l, h))?;
-        let x = (x + self.proj.forward(&y)?)?;
-        let m = self
-            .fc2
-            .forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.gelu()?)?;
+        let x = (x + ops::linear(&self.proj, &y)?)?;
+        let m = ops::linear(
+            &self.fc2,
+            &ops::gelu(&ops::linear(&self.fc1, &self.norm2.forward(&x)?)?)?,
+        )?;
         Ok((x + m)?)
     }
 }
@@ -192,16 +192,16 @@ impl ActionHead {
             )));
         }
         let dt = self.anchors.dtype();
-        let c = self.cond_proj.forward(&cond.to_dtype(dt)?)?.unsqueeze(1)?;
+        let c = ops::linear(&self.cond_proj, &cond.to_dtype(dt)?)?.unsqueeze(1)?;
         let te = self.t_embedder.forward(ts, dt, x.device())?.unsqueeze(1)?;
-        let xe = self.x_embedder.forward(&x.to_dtype(dt)?)?;
+        let xe = ops::linear(&self.x_embedder, &x.to_dtype(dt)?)?;
         let mut h = Tensor::cat(&[&c, &te, &xe], 1)?;
         for blk in &self.blocks {
             h = blk.forward(&h)?;
         }
         let h = self.norm_final.forward(&h.narrow(1, 2, m)?)?;
-        let x0 = self.traj_head.forward(&h)?;
-        let s = self.score_head.forward(&h)?.squeeze(D::Minus1)?;
+        let x0 = ops::linear(&self.traj_head, &h)?;
+        let s = ops::linear(&self.score_head, &h)?.squeeze(D::Minus1)?;
         Ok((x0, s))
     }
 

@@ -501,6 +501,83 @@ pub fn swiglu(g: &Tensor, u: &Tensor) -> candle_core::Result<Tensor> {
     g.contiguous()?.apply_op2(&u.contiguous()?, SwiGlu)
 }
 
+/// √(2/π), the tanh approximation's constant (candle's `gelu`).
+const SQRT_TWO_OVER_PI: f32 = 0.797_884_6;
+
+/// tanh through e^(−2|z|) ≤ 1 (vectorises; libm's tanhf does not).
+#[inline(always)]
+fn tanh(z: f32) -> f32 {
+    let e = exp_nonpos(-2.0 * z.abs());
+    let t = (1.0 - e) / (1.0 + e);
+    t.copysign(z)
+}
+
+/// tanh-approximated GELU, candle's `gelu` elementwise: its backward in
+/// candle is eleven tensor passes (two `powf`, a `tanh`); here one.
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "fused-gelu"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, self.name())?;
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(CHUNK_ELEMS)
+            .zip(x.par_chunks(CHUNK_ELEMS))
+            .for_each(|(y, x)| {
+                for (y, &v) in y.iter_mut().zip(x) {
+                    *y = 0.5 * v * (1.0 + tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v)));
+                }
+            });
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+    fn bwd(&self, x: &Tensor, _y: &Tensor, dy: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(
+            x.contiguous()?
+                .apply_op2_no_bwd(&dy.contiguous()?, &GeluGrad)?,
+        ))
+    }
+}
+
+/// With t = tanh(c(x + 0.044715x³)): dx = dy·(½(1 + t) + ½x(1 − t²)·c(1 + 3·0.044715x²)).
+struct GeluGrad;
+
+impl CustomOp2 for GeluGrad {
+    fn name(&self) -> &'static str {
+        "fused-gelu-grad"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let dy = f32_slice(s2, l2, self.name())?;
+        if x.len() != dy.len() {
+            candle_core::bail!("{}: shapes differ", self.name())
+        }
+        let mut dx = vec![0f32; x.len()];
+        dx.par_chunks_mut(CHUNK_ELEMS)
+            .zip(x.par_chunks(CHUNK_ELEMS).zip(dy.par_chunks(CHUNK_ELEMS)))
+            .for_each(|(dx, (x, dy))| {
+                for ((dx, &v), &g) in dx.iter_mut().zip(x).zip(dy) {
+                    let t = tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v));
+                    let du = SQRT_TWO_OVER_PI * (1.0 + 3.0 * 0.044715 * v * v);
+                    *dx = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
+                }
+            });
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+/// tanh-approximated GELU (candle's `gelu`), differentiable.
+pub fn gelu(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.contiguous()?.apply_op1(Gelu)
+}
+
 /// Grouped attention `softmax(q kᵀ + mask) v` as one graph node, with the
 /// probabilities kept for the backward: candle's graph would hold four
 /// score-sized nodes per layer (two matmul outputs, the softmax, a reshape),
@@ -724,6 +801,18 @@ mod tests {
             assert_grad_close(&gf, &gc, x, 1e-5);
         }
         assert!(swiglu(g.as_tensor(), &u.as_tensor().narrow(2, 0, 8).unwrap()).is_err());
+    }
+
+    #[test]
+    fn gelu_and_its_gradient_match_candles() {
+        let x = randn(&[3, 7, 50], 31);
+        let x4 = (x.as_tensor() * 4.0).unwrap(); // into both tails
+        let fused = gelu(&x4).unwrap();
+        let comp = x4.gelu().unwrap();
+        assert!(max_diff(&fused, &comp) < 1e-6);
+        let gf = weighted(&fused, 32).backward().unwrap();
+        let gc = weighted(&comp, 32).backward().unwrap();
+        assert_grad_close(&gf, &gc, &x, 1e-5);
     }
 
     #[test]

@@ -60,6 +60,48 @@ pub fn rope_i(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// tanh-approximated GELU (candle's `gelu`); fused with its backward when tracked.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if tracked(&[x]) && fused::eligible(x) {
+        Ok(fused::gelu(x)?)
+    } else {
+        Ok(x.gelu()?)
+    }
+}
+
+/// `x Wᵀ + b` over the last dimension. With gradients tracked the leading
+/// dimensions are flattened into rows and the bias enters as `1 bᵀ`, so that
+/// candle's backward finds the weight and bias gradients by one gemm each:
+/// its gradient of a broadcast operand is a strided single-thread reduction
+/// over the broadcast dimensions (a quarter of the action head's training
+/// step). Inference runs candle's `Linear`.
+pub fn linear(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
+    let w = l.weight();
+    let b = l.bias();
+    if !tracked(&[x, w]) && !b.is_some_and(|b| b.track_op()) {
+        return Ok(l.forward(x)?);
+    }
+    let mut dims = x.dims().to_vec();
+    let din = x.dim(D::Minus1)?;
+    let rows = x.elem_count() / din.max(1);
+    let y = x.reshape((rows, din))?.matmul(&w.t()?)?;
+    let y = match b {
+        Some(b) => (y + ones_rows(rows, b)?)?,
+        None => y,
+    };
+    if let Some(last) = dims.last_mut() {
+        *last = w.dim(0)?;
+    }
+    Ok(y.reshape(dims)?)
+}
+
+/// `v` `(D)` repeated over `rows` rows as a product `1 vᵀ` `(rows, D)`: its
+/// gradient with respect to `v` is a gemm, not a reduction.
+fn ones_rows(rows: usize, v: &Tensor) -> Result<Tensor> {
+    let ones = Tensor::ones((rows, 1), v.dtype(), v.device())?;
+    Ok(ones.matmul(&v.unsqueeze(0)?)?)
+}
+
 /// Affine LayerNorm over the last dimension.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
@@ -83,12 +125,16 @@ impl LayerNorm {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if tracked(&[x, &self.weight, &self.bias]) {
-            Ok(candle_nn::ops::layer_norm_slow(
-                x,
-                &self.weight,
-                &self.bias,
-                self.eps as f32,
-            )?)
+            // candle's layer_norm_slow, with the affine part as in [`linear`].
+            let dims = x.dims().to_vec();
+            let d = x.dim(D::Minus1)?;
+            let rows = x.elem_count() / d.max(1);
+            let x = x.reshape((rows, d))?;
+            let xc = x.broadcast_sub(&x.mean_keepdim(1)?)?;
+            let var = xc.sqr()?.mean_keepdim(1)?;
+            let xhat = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+            let y = ((xhat * ones_rows(rows, &self.weight)?)? + ones_rows(rows, &self.bias)?)?;
+            Ok(y.reshape(dims)?)
         } else {
             Ok(self.inner.forward(x)?)
         }
@@ -131,5 +177,113 @@ impl RmsNorm {
         } else {
             Ok(self.inner.forward(x)?)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+
+    fn randn(dims: &[usize], seed: u64) -> Var {
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = dims.iter().product();
+        let v: Vec<f32> = (0..n)
+            .map(|_| rand_distr::StandardNormal.sample(&mut rng))
+            .collect();
+        Var::from_tensor(&Tensor::from_vec(v, dims, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    /// `a` and `b` agree within `tol`, and so do the gradients of a weighted
+    /// sum of each with respect to every variable in `vars`.
+    fn assert_same(a: &Tensor, b: &Tensor, vars: &[&Var], tol: f32) {
+        assert!(max_diff(a, b) < tol, "values differ by {}", max_diff(a, b));
+        let w = randn(a.dims(), 99);
+        let ga = (a * w.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gb = (b * w.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for v in vars {
+            let (x, y) = (
+                ga.get(v.as_tensor()).unwrap(),
+                gb.get(v.as_tensor()).unwrap(),
+            );
+            assert!(
+                max_diff(x, y) < tol,
+                "gradients differ by {}",
+                max_diff(x, y)
+            );
+        }
+    }
+
+    #[test]
+    fn the_tracked_linear_is_candles_linear_with_its_gradients() {
+        let x = randn(&[4, 6, 5], 1);
+        let w = randn(&[3, 5], 2);
+        let b = randn(&[3], 3);
+        for bias in [Some(b.as_tensor().clone()), None] {
+            let l = candle_nn::Linear::new(w.as_tensor().clone(), bias.clone());
+            let ours = linear(&l, x.as_tensor()).unwrap();
+            assert_eq!(ours.dims(), &[4, 6, 3]);
+            let theirs = l.forward(x.as_tensor()).unwrap();
+            let vars: Vec<&Var> = if bias.is_some() {
+                vec![&x, &w, &b]
+            } else {
+                vec![&x, &w]
+            };
+            assert_same(&ours, &theirs, &vars, 1e-5);
+        }
+        // Untracked input and weights take candle's path unchanged.
+        let l = candle_nn::Linear::new(w.as_tensor().detach(), Some(b.as_tensor().detach()));
+        let xd = x.as_tensor().detach();
+        assert_eq!(
+            max_diff(&linear(&l, &xd).unwrap(), &l.forward(&xd).unwrap()),
+            0.0
+        );
+    }
+
+    #[test]
+    fn the_tracked_layer_norm_is_candles_with_its_gradients() {
+        let x = randn(&[3, 4, 16], 4);
+        let w = randn(&[16], 5);
+        let b = randn(&[16], 6);
+        let ln = LayerNorm {
+            inner: candle_nn::LayerNorm::new(w.as_tensor().clone(), b.as_tensor().clone(), 1e-6),
+            weight: w.as_tensor().clone(),
+            bias: b.as_tensor().clone(),
+            eps: 1e-6,
+        };
+        let ours = ln.forward(x.as_tensor()).unwrap();
+        let theirs =
+            candle_nn::ops::layer_norm_slow(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-6)
+                .unwrap();
+        assert_same(&ours, &theirs, &[&x, &w, &b], 1e-5);
+        // And the inference kernel's value.
+        let fast = ln.inner.forward(&x.as_tensor().detach()).unwrap();
+        assert!(max_diff(&ours.detach(), &fast) < 1e-5);
+        assert_eq!(ours.dtype(), DType::F32);
     }
 }

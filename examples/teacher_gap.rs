@@ -1,0 +1,417 @@
+//! Where the student's plans part from its teacher's, measured on the states the
+//! student reaches itself (docs/TRAINING.md, "Session 19").
+//!
+//! `compare MODEL TASK EPISODES SEED [never|in|out]`: drives episodes with the checkpoint and, at
+//! every step, asks the anticipating teacher for its plan; prints the last
+//! waypoint's gap (chosen plan, and the nearest of the 40 denoised anchors), with
+//! the target in view and not, and the score rank of that nearest anchor.
+//! An optional last argument `in` / `out` lets the teacher drive the steps where
+//! the target is in / out of view (the student's plans still scored): how much of
+//! the gap to the teacher's success rate each kind of state holds.
+//! `collect MODEL OUT TASK EPISODES SEED`: the same drive, storing the LLM's last
+//! hidden state and the teacher's plan per step (DAgger's labels).
+//! `fit MODEL OUT_DIR STEPS LR DATA...`: trains the action head alone on those
+//! pairs (SPEC §1's head loss, λ = 100; episodes with (index + file) % 5 == 0
+//! held out) and reports the held-out chosen-plan error: is the head
+//! under-trained for the conditions its LLM gives?
+//!
+//! `cargo run --release --example teacher_gap -- compare /tmp/runs/k2 stt 8 2000`
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::Context;
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use rand::{Rng, SeedableRng};
+use trackvla::config::TrackVlaConfig;
+use trackvla::model::loader::{load_dir, load_for_training, save_checkpoint, LoadOptions};
+use trackvla::model::preprocess::{decode_image, ImageLimits};
+use trackvla::model::{Noise, TrackOutput, TrackVla};
+use trackvla::sim::episode::{episode_seed, EpisodeSpec, Sim, SimConfig, Task};
+use trackvla::sim::eval::JPEG_QUALITY;
+use trackvla::sim::expert::Expert;
+use trackvla::sim::metrics::Judge;
+use trackvla::sim::render::{encode_jpeg, Renderer};
+use trackvla::train::{head_loss, lr_at, pretrain, vars_where, TrainOptions};
+
+fn load(dir: &Path) -> anyhow::Result<TrackVla> {
+    let opts = LoadOptions {
+        dtype: DType::F32,
+        device: Device::Cpu,
+        seed: 0,
+        quantize: None,
+    };
+    let cfg = TrackVlaConfig::from_file(&dir.join("config.json"))?;
+    let tok = tokenizers::Tokenizer::from_file(dir.join("tokenizer.json"))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let model = load_for_training(cfg, tok, &opts)?;
+    let vars = vars_where(&model, |_| true)?;
+    let n = pretrain::load_vars(&dir.join("model.safetensors"), &vars, true)?;
+    eprintln!("loaded {n} of {} tensors", vars.len());
+    Ok(model)
+}
+
+/// One step of a drive: the simulator before the step, the student's output,
+/// the teacher's plan.
+struct Visit<'a> {
+    sim: &'a Sim,
+    out: &'a TrackOutput,
+    teacher: &'a [[f32; 3]],
+}
+
+/// Who drives a step: the student, or the teacher when the target is in view
+/// (`In`), out of view (`Out`).
+#[derive(Clone, Copy, PartialEq, Debug)]
+enum Swap {
+    Never,
+    In,
+    Out,
+}
+
+/// Episodes' success rate and mean tracking rate.
+struct Score {
+    success: usize,
+    tr: f64,
+}
+
+/// Drives `episodes` of `task` with the model (the teacher in the states `swap`
+/// names); `visit` sees every step.
+fn drive(
+    model: &TrackVla,
+    (task, episodes, seed): (Task, usize, u64),
+    swap: Swap,
+    mut visit: impl FnMut(usize, &Visit) -> anyhow::Result<()>,
+) -> anyhow::Result<Score> {
+    let cfg = SimConfig::default();
+    let mut score = Score {
+        success: 0,
+        tr: 0.0,
+    };
+    for i in 0..episodes {
+        let spec = EpisodeSpec::generate(task, episode_seed(seed, i as u64));
+        let instruction = spec.instruction.clone();
+        let noise = Noise::Seed(spec.seed);
+        let mut sim = Sim::new(spec, cfg);
+        let mut renderer = Renderer::new(cfg.camera);
+        let mut teacher = Expert::anticipating();
+        teacher.reset();
+        let mut judge = Judge::new(cfg.max_steps);
+        let mut history = Vec::new();
+        loop {
+            let img = renderer.render(&sim.spec.world, sim.robot, &sim.figures());
+            let jpeg = encode_jpeg(&img, JPEG_QUALITY)?;
+            let rgb = decode_image(&jpeg, ImageLimits::default())?;
+            let enc = model.encode_images(&[rgb])?;
+            let current = enc.frames()?.into_iter().next().context("no frame")?;
+            let out = model.track(&history, &current, &instruction, &noise)?;
+            history.push(current);
+            if history.len() > model.config.history_frames {
+                history.remove(0);
+            }
+            let t = teacher.act(&sim);
+            visit(
+                i,
+                &Visit {
+                    sim: &sim,
+                    out: &out,
+                    teacher: &t,
+                },
+            )?;
+            let teacher_drives = match swap {
+                Swap::Never => false,
+                Swap::In => sim.faces(0),
+                Swap::Out => !sim.faces(0),
+            };
+            let plan = if teacher_drives { &t } else { &out.best };
+            if judge.push(sim.apply(plan)).is_some() {
+                break;
+            }
+        }
+        let m = judge.finish();
+        score.success += usize::from(m.success);
+        score.tr += f64::from(m.tr) / episodes as f64;
+        eprintln!("episode {i}: {} steps, success {}", m.steps, m.success);
+    }
+    Ok(score)
+}
+
+fn task_arg(s: &str) -> anyhow::Result<Task> {
+    Ok(serde_json::from_str(&format!("\"{s}\""))?)
+}
+
+/// Distance between two waypoints' positions.
+fn gap(a: &[f32], b: &[f32; 3]) -> f64 {
+    (((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)) as f64).sqrt()
+}
+
+fn compare(a: &[String]) -> anyhow::Result<()> {
+    // The served path: weights as tensors, not variables (whose ops are the training path's).
+    let opts = LoadOptions {
+        dtype: DType::F32,
+        device: Device::Cpu,
+        seed: 0,
+        quantize: None,
+    };
+    let model = load_dir(Path::new(&a[2]), &opts)?;
+    let (task, episodes, seed) = (task_arg(&a[3])?, a[4].parse()?, a[5].parse()?);
+    let swap = match a.get(6).map(|s| s.as_str()) {
+        None | Some("never") => Swap::Never,
+        Some("in") => Swap::In,
+        Some("out") => Swap::Out,
+        Some(o) => anyhow::bail!("unknown swap {o} (never, in, out)"),
+    };
+    // Per group (target in view, not): steps, chosen gap, nearest-anchor gap.
+    let mut g = [[0f64; 3]; 2];
+    // Mean last waypoint (x, y, θ): student, teacher.
+    let mut mean = [[0f64; 3]; 2];
+    let mut rank = [0usize; 6];
+    let score = drive(&model, (task, episodes, seed), swap, |_, v| {
+        let last = v.teacher.len() - 1;
+        let t = &v.teacher[last];
+        let s = &v.out.best[last];
+        let trajs = v.out.trajectories.to_vec3::<f32>()?;
+        let scores = v.out.scores.to_vec1::<f32>()?;
+        let gaps: Vec<f64> = trajs.iter().map(|tr| gap(&tr[last], t)).collect();
+        let (near, near_gap) =
+            gaps.iter().enumerate().fold(
+                (0, f64::INFINITY),
+                |b, (j, &e)| if e < b.1 { (j, e) } else { b },
+            );
+        rank[scores.iter().filter(|&&x| x > scores[near]).count().min(5)] += 1;
+        let k = usize::from(!v.sim.faces(0));
+        g[k][0] += 1.0;
+        g[k][1] += gap(s, t);
+        g[k][2] += near_gap;
+        for c in 0..3 {
+            mean[0][c] += s[c] as f64;
+            mean[1][c] += t[c] as f64;
+        }
+        Ok(())
+    })?;
+    let n = g[0][0] + g[1][0];
+    let all = |c: usize| (g[0][c] + g[1][c]) / n;
+    println!(
+        "{task:?}, teacher drives {swap:?}: {episodes} episodes, SR {} %, TR {:.3}, {n} steps",
+        100 * score.success / episodes.max(1),
+        score.tr
+    );
+    println!(
+        "last waypoint mean (x, y, θ): student ({:.3}, {:.3}, {:.3}), teacher ({:.3}, {:.3}, {:.3})",
+        mean[0][0] / n, mean[0][1] / n, mean[0][2] / n, mean[1][0] / n, mean[1][1] / n, mean[1][2] / n
+    );
+    println!(
+        "gap to the teacher's last waypoint: chosen {:.3} m, nearest anchor {:.3} m",
+        all(1),
+        all(2)
+    );
+    for (k, name) in ["target in view", "target not in view"].iter().enumerate() {
+        let m = g[k][0].max(1.0);
+        println!(
+            "  {name}: {} steps, chosen {:.3} m, nearest anchor {:.3} m",
+            g[k][0],
+            g[k][1] / m,
+            g[k][2] / m
+        );
+    }
+    println!("score rank of the nearest anchor (0, 1, 2, 3, 4, 5+): {rank:?}");
+    Ok(())
+}
+
+fn collect(a: &[String]) -> anyhow::Result<()> {
+    let model = load(Path::new(&a[2]))?;
+    let out = &a[3];
+    let (task, episodes, seed) = (task_arg(&a[4])?, a[5].parse()?, a[6].parse()?);
+    let (mut conds, mut plans, mut eps, mut facing) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let score = drive(&model, (task, episodes, seed), Swap::Never, |i, v| {
+        conds.extend(v.out.last_hidden.to_vec1::<f32>()?);
+        plans.extend(v.teacher.iter().flatten().copied());
+        eps.push(i as u32);
+        facing.push(u32::from(v.sim.faces(0)));
+        Ok(())
+    })?;
+    let n = eps.len();
+    let d = conds.len() / n.max(1);
+    let nw = plans.len() / (3 * n.max(1));
+    let mut map = HashMap::new();
+    map.insert(
+        "cond".to_string(),
+        Tensor::from_vec(conds, (n, d), &Device::Cpu)?,
+    );
+    map.insert(
+        "plan".to_string(),
+        Tensor::from_vec(plans, (n, nw, 3), &Device::Cpu)?,
+    );
+    map.insert(
+        "episode".to_string(),
+        Tensor::from_vec(eps, n, &Device::Cpu)?,
+    );
+    map.insert(
+        "facing".to_string(),
+        Tensor::from_vec(facing, n, &Device::Cpu)?,
+    );
+    candle_core::safetensors::save(&map, out)?;
+    eprintln!("{n} samples, SR {}/{episodes}", score.success);
+    Ok(())
+}
+
+struct Data {
+    cond: Tensor,
+    plans: Vec<Vec<[f32; 3]>>,
+    facing: Vec<bool>,
+}
+
+fn chosen_err(model: &TrackVla, data: &Data) -> anyhow::Result<(f64, f64, f64)> {
+    let head = model.action_head().context("no head")?;
+    let n = data.plans.len();
+    let (mut all, mut f, mut nf, mut cf) = (0.0, 0.0, 0.0, 0usize);
+    for s in (0..n).step_by(256) {
+        let b = (n - s).min(256);
+        let cond = data.cond.narrow(0, s, b)?;
+        let cfg = head.config();
+        let noise = Tensor::zeros(
+            (b, cfg.num_anchors, cfg.num_waypoints, 3),
+            DType::F32,
+            &Device::Cpu,
+        )?;
+        let out = head.sample(&cond, &noise)?;
+        let trajs = out.trajectories.to_dtype(DType::F32)?;
+        for j in 0..b {
+            let best = trajs.get(j)?.get(out.best[j])?.to_vec2::<f32>()?;
+            let p = &data.plans[s + j];
+            let e =
+                (((best[9][0] - p[9][0]).powi(2) + (best[9][1] - p[9][1]).powi(2)) as f64).sqrt();
+            all += e;
+            if data.facing[s + j] {
+                f += e;
+                cf += 1;
+            } else {
+                nf += e;
+            }
+        }
+    }
+    Ok((
+        all / n as f64,
+        f / cf.max(1) as f64,
+        nf / (n - cf).max(1) as f64,
+    ))
+}
+
+fn fit(a: &[String]) -> anyhow::Result<()> {
+    let dir = Path::new(&a[2]);
+    let model = load(dir)?;
+    let out = Path::new(&a[3]);
+    let steps: usize = a[4].parse()?;
+    let lr: f64 = a[5].parse()?;
+    let (mut tr_c, mut tr_p, mut tr_f) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut va_c, mut va_p, mut va_f) = (Vec::new(), Vec::new(), Vec::new());
+    for (k, file) in a[6..].iter().enumerate() {
+        let m = candle_core::safetensors::load(file, &Device::Cpu)?;
+        let cond = m["cond"].to_vec2::<f32>()?;
+        let plan = m["plan"].to_vec3::<f32>()?;
+        let ep = m["episode"].to_vec1::<u32>()?;
+        let fa = m["facing"].to_vec1::<u32>()?;
+        for i in 0..ep.len() {
+            let p: Vec<[f32; 3]> = plan[i].iter().map(|w| [w[0], w[1], w[2]]).collect();
+            let held = (ep[i] as usize + k).is_multiple_of(5);
+            let (c, pp, f) = if held {
+                (&mut va_c, &mut va_p, &mut va_f)
+            } else {
+                (&mut tr_c, &mut tr_p, &mut tr_f)
+            };
+            c.push(Tensor::new(cond[i].as_slice(), &Device::Cpu)?);
+            pp.push(p);
+            f.push(fa[i] == 1);
+        }
+    }
+    let train = Data {
+        cond: Tensor::stack(&tr_c, 0)?,
+        plans: tr_p,
+        facing: tr_f,
+    };
+    let val = Data {
+        cond: Tensor::stack(&va_c, 0)?,
+        plans: va_p,
+        facing: va_f,
+    };
+    eprintln!("train {} held-out {}", train.plans.len(), val.plans.len());
+    let report = |step: usize, model: &TrackVla| -> anyhow::Result<()> {
+        let (v, vf, vn) = chosen_err(model, &val)?;
+        let (t, _, _) = chosen_err(model, &train)?;
+        println!(
+            "step {step}: held-out chosen err {v:.3} (facing {vf:.3}, not {vn:.3}) | train {t:.3}"
+        );
+        Ok(())
+    };
+    report(0, &model)?;
+    let vars: Vec<Var> = vars_where(&model, |k| {
+        k.contains("action_head.") && !k.ends_with("action_head.anchors")
+    })?
+    .into_iter()
+    .map(|(_, v)| v)
+    .collect();
+    let opts = TrainOptions {
+        steps,
+        batch_track: 64,
+        lr,
+        warmup_steps: steps / 20,
+        ..Default::default()
+    };
+    let mut opt = AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr,
+            weight_decay: 0.01,
+            ..Default::default()
+        },
+    )?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let head = model.action_head().context("no head")?;
+    let n = train.plans.len();
+    let mut acc = (0.0, 0.0);
+    let t0 = std::time::Instant::now();
+    for step in 0..steps {
+        opt.set_learning_rate(lr_at(&opts, step));
+        let idx: Vec<u32> = (0..64).map(|_| rng.random_range(0..n) as u32).collect();
+        let cond = train
+            .cond
+            .index_select(&Tensor::new(idx.as_slice(), &Device::Cpu)?, 0)?;
+        let wps: Vec<&[[f32; 3]]> = idx
+            .iter()
+            .map(|&i| train.plans[i as usize].as_slice())
+            .collect();
+        let (mse, bce) = head_loss(head, &cond, &wps, &opts, &mut rng)?;
+        let total = (&mse + (&bce * opts.lambda)?)?;
+        opt.backward_step(&total)?;
+        acc.0 += mse.to_scalar::<f32>()? as f64;
+        acc.1 += bce.to_scalar::<f32>()? as f64;
+        if (step + 1) % 250 == 0 {
+            println!(
+                "  steps {}: mse {:.4} bce {:.4} ({:.1} s)",
+                step + 1,
+                acc.0 / 250.0,
+                acc.1 / 250.0,
+                t0.elapsed().as_secs_f64()
+            );
+            acc = (0.0, 0.0);
+        }
+        if (step + 1) % 1000 == 0 || step + 1 == steps {
+            report(step + 1, &model)?;
+        }
+    }
+    let tok = std::fs::read(dir.join("tokenizer.json"))?;
+    save_checkpoint(&model, &tok, out, DType::F32)?;
+    std::fs::copy(dir.join("config.json"), out.join("config.json"))?;
+    Ok(())
+}
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    match a.get(1).map(|s| s.as_str()) {
+        Some("compare") => compare(&a),
+        Some("collect") => collect(&a),
+        Some("fit") => fit(&a),
+        _ => anyhow::bail!("usage: teacher_gap compare|collect|fit ..."),
+    }
+}
