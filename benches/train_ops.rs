@@ -5,13 +5,16 @@
 //! The "composed" attention already uses the fused softmax: what is measured
 //! is the single graph node.
 //!
+//! The action head's linear layers, LayerNorm and GELU (32 samples × 42 tokens)
+//! against candle's `Linear`, `layer_norm_slow` and `gelu`.
+//!
 //! `cargo bench --bench train_ops`
 
 use std::time::Duration;
 
 use candle_core::{Device, Tensor, Var, D};
 use criterion::{criterion_group, criterion_main, Criterion};
-use trackvla::model::{fused, llama};
+use trackvla::model::{fused, llama, ops};
 
 fn var(shape: &[usize]) -> Var {
     let t = Tensor::randn(0f32, 1.0, shape, &Device::Cpu).expect("randn");
@@ -101,6 +104,47 @@ fn train_ops(c: &mut Criterion) {
     });
     g.bench_function("swiglu fwd+bwd fused", |bn| {
         bn.iter(|| fwd_bwd(fused::swiglu(gt, ut).expect("swiglu"), &upm))
+    });
+    // The action head's shapes: 32 samples × (2 + 40 anchors) tokens × 128, MLP 512.
+    let (hb, ht, hd2) = (32, 42, 128);
+    let xa = var(&[hb, ht, hd2]);
+    let (wa, ba) = (var(&[4 * hd2, hd2]), var(&[4 * hd2]));
+    let lin = candle_nn::Linear::new(wa.as_tensor().clone(), Some(ba.as_tensor().clone()));
+    let xa = xa.as_tensor();
+    let upl = Tensor::randn(0f32, 1.0, (hb, ht, 4 * hd2), &Device::Cpu).expect("randn");
+    g.bench_function("head linear+bias fwd+bwd candle", |bn| {
+        bn.iter(|| {
+            fwd_bwd(
+                candle_core::Module::forward(&lin, xa).expect("linear"),
+                &upl,
+            )
+        })
+    });
+    g.bench_function("head linear+bias fwd+bwd rows", |bn| {
+        bn.iter(|| fwd_bwd(ops::linear(&lin, xa).expect("linear"), &upl))
+    });
+    let (lw, lb) = (var(&[hd2]), var(&[hd2]));
+    let ln = ops::LayerNorm::from_weights(lw.as_tensor().clone(), lb.as_tensor().clone(), 1e-6);
+    let upn = Tensor::randn(0f32, 1.0, (hb, ht, hd2), &Device::Cpu).expect("randn");
+    g.bench_function("head layer norm fwd+bwd candle", |bn| {
+        bn.iter(|| {
+            fwd_bwd(
+                candle_nn::ops::layer_norm_slow(xa, lw.as_tensor(), lb.as_tensor(), 1e-6)
+                    .expect("ln"),
+                &upn,
+            )
+        })
+    });
+    g.bench_function("head layer norm fwd+bwd rows", |bn| {
+        bn.iter(|| fwd_bwd(ln.forward(xa).expect("ln"), &upn))
+    });
+    let xg = var(&[hb, ht, 4 * hd2]);
+    let xg = xg.as_tensor();
+    g.bench_function("head gelu fwd+bwd candle", |bn| {
+        bn.iter(|| fwd_bwd(xg.gelu().expect("gelu"), &upl))
+    });
+    g.bench_function("head gelu fwd+bwd fused", |bn| {
+        bn.iter(|| fwd_bwd(fused::gelu(xg).expect("gelu"), &upl))
     });
     g.finish();
 }

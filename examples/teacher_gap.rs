@@ -166,6 +166,8 @@ fn compare(a: &[String]) -> anyhow::Result<()> {
     // Mean last waypoint (x, y, θ): student, teacher.
     let mut mean = [[0f64; 3]; 2];
     let mut rank = [0usize; 6];
+    // By robot–target distance (< 2, 2–3, 3–4, ≥ 4 m): steps, student's and teacher's last x.
+    let mut by_dist = [[0f64; 3]; 4];
     let score = drive(&model, (task, episodes, seed), swap, |_, v| {
         let last = v.teacher.len() - 1;
         let t = &v.teacher[last];
@@ -183,6 +185,12 @@ fn compare(a: &[String]) -> anyhow::Result<()> {
         g[k][0] += 1.0;
         g[k][1] += gap(s, t);
         g[k][2] += near_gap;
+        let tp = v.sim.target().pos;
+        let d = (v.sim.robot.x - tp[0]).hypot(v.sim.robot.y - tp[1]);
+        let bin = &mut by_dist[(d.max(1.0) as usize - 1).min(3)];
+        bin[0] += 1.0;
+        bin[1] += f64::from(s[0]);
+        bin[2] += f64::from(t[0]);
         for c in 0..3 {
             mean[0][c] += s[c] as f64;
             mean[1][c] += t[c] as f64;
@@ -212,6 +220,15 @@ fn compare(a: &[String]) -> anyhow::Result<()> {
             g[k][0],
             g[k][1] / m,
             g[k][2] / m
+        );
+    }
+    for (b, name) in ["< 2 m", "2-3 m", "3-4 m", ">= 4 m"].iter().enumerate() {
+        let m = by_dist[b][0].max(1.0);
+        println!(
+            "  target {name} away: {} steps, last waypoint x student {:.3}, teacher {:.3}",
+            by_dist[b][0],
+            by_dist[b][1] / m,
+            by_dist[b][2] / m
         );
     }
     println!("score rank of the nearest anchor (0, 1, 2, 3, 4, 5+): {rank:?}");

@@ -115,12 +115,16 @@ impl LayerNorm {
     pub fn load(vb: Vb, dim: usize, eps: f64) -> Result<Self> {
         let weight = vb.get_init(dim, "weight", Init::Ones)?;
         let bias = vb.get_init(dim, "bias", Init::Zeros)?;
-        Ok(Self {
+        Ok(Self::from_weights(weight, bias, eps))
+    }
+
+    pub fn from_weights(weight: Tensor, bias: Tensor, eps: f64) -> Self {
+        Self {
             inner: candle_nn::LayerNorm::new(weight.clone(), bias.clone(), eps),
             weight,
             bias,
             eps,
-        })
+        }
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -270,12 +274,7 @@ mod tests {
         let x = randn(&[3, 4, 16], 4);
         let w = randn(&[16], 5);
         let b = randn(&[16], 6);
-        let ln = LayerNorm {
-            inner: candle_nn::LayerNorm::new(w.as_tensor().clone(), b.as_tensor().clone(), 1e-6),
-            weight: w.as_tensor().clone(),
-            bias: b.as_tensor().clone(),
-            eps: 1e-6,
-        };
+        let ln = LayerNorm::from_weights(w.as_tensor().clone(), b.as_tensor().clone(), 1e-6);
         let ours = ln.forward(x.as_tensor()).unwrap();
         let theirs =
             candle_nn::ops::layer_norm_slow(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-6)
