@@ -14,6 +14,8 @@
 //! pairs (SPEC §1's head loss, λ = 100; episodes with (index + file) % 5 == 0
 //! held out) and reports the held-out chosen-plan error: is the head
 //! under-trained for the conditions its LLM gives?
+//! `probe DATA...`: held-out R² of a ridge read-out from those conditions to the
+//! teacher's last waypoint (x, y, θ).
 //!
 //! `cargo run --release --example teacher_gap -- compare /tmp/runs/k2 stt 8 2000`
 
@@ -423,12 +425,66 @@ fn fit(a: &[String]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Held-out R² of a ridge read-out from the collected conditions to the
+/// teacher's last waypoint (x, y, θ): how much of the plan the condition carries
+/// linearly, on unseen episodes (same split as `fit`).
+fn probe(a: &[String]) -> anyhow::Result<()> {
+    let (mut xt, mut yt, mut xv, mut yv) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (k, file) in a[2..].iter().enumerate() {
+        let m = candle_core::safetensors::load(file, &Device::Cpu)?;
+        let cond = m["cond"].to_vec2::<f32>()?;
+        let plan = m["plan"].to_vec3::<f32>()?;
+        let ep = m["episode"].to_vec1::<u32>()?;
+        for i in 0..ep.len() {
+            let x: Vec<f64> = cond[i].iter().map(|&v| f64::from(v)).collect();
+            let last = plan[i].last().context("empty plan")?;
+            let y = [last[0], last[1], last[2]].map(f64::from);
+            if (ep[i] as usize + k).is_multiple_of(5) {
+                xv.push(x);
+                yv.push(y);
+            } else {
+                xt.push(x);
+                yt.push(y);
+            }
+        }
+    }
+    // Standardise on the fitting set, then append the intercept.
+    let d = xt.first().map_or(0, |r| r.len());
+    let n = xt.len().max(1) as f64;
+    for j in 0..d {
+        let mean = xt.iter().map(|r| r[j]).sum::<f64>() / n;
+        let sd = (xt.iter().map(|r| (r[j] - mean).powi(2)).sum::<f64>() / n)
+            .sqrt()
+            .max(1e-9);
+        for r in xt.iter_mut().chain(xv.iter_mut()) {
+            r[j] = (r[j] - mean) / sd;
+        }
+    }
+    for r in xt.iter_mut().chain(xv.iter_mut()) {
+        r.push(1.0);
+    }
+    println!("train {} held-out {}", xt.len(), xv.len());
+    for penalty in [1e-3, 1e-2, 1e-1] {
+        let mut line = format!("penalty {penalty}:");
+        for (c, name) in ["x", "y", "θ"].iter().enumerate() {
+            let ytc: Vec<f64> = yt.iter().map(|y| y[c]).collect();
+            let yvc: Vec<f64> = yv.iter().map(|y| y[c]).collect();
+            let held = pretrain::ridge_r2((&xt, &ytc), (&xv, &yvc), penalty)?;
+            let fit = pretrain::ridge_r2((&xt, &ytc), (&xt, &ytc), penalty)?;
+            line += &format!(" {name} R² {held:.3} (in-sample {fit:.3})");
+        }
+        println!("{line}");
+    }
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
     match a.get(1).map(|s| s.as_str()) {
         Some("compare") => compare(&a),
         Some("collect") => collect(&a),
         Some("fit") => fit(&a),
-        _ => anyhow::bail!("usage: teacher_gap compare|collect|fit ..."),
+        Some("probe") => probe(&a),
+        _ => anyhow::bail!("usage: teacher_gap compare|collect|fit|probe ..."),
     }
 }
