@@ -133,10 +133,20 @@ impl LayerNorm {
             let dims = x.dims().to_vec();
             let d = x.dim(D::Minus1)?;
             let rows = x.elem_count() / d.max(1);
+            let dtype = x.dtype();
+            // Statistics in f32 for half-precision input, as candle's.
+            let x = match dtype {
+                candle_core::DType::F16 | candle_core::DType::BF16 => {
+                    x.to_dtype(candle_core::DType::F32)?
+                }
+                _ => x.clone(),
+            };
             let x = x.reshape((rows, d))?;
             let xc = x.broadcast_sub(&x.mean_keepdim(1)?)?;
             let var = xc.sqr()?.mean_keepdim(1)?;
-            let xhat = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+            let xhat = xc
+                .broadcast_div(&(var + self.eps)?.sqrt()?)?
+                .to_dtype(dtype)?;
             let y = ((xhat * ones_rows(rows, &self.weight)?)? + ones_rows(rows, &self.bias)?)?;
             Ok(y.reshape(dims)?)
         } else {
