@@ -651,11 +651,12 @@ pub fn attention(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::{Device, Var, D};
 
-    fn randn(shape: &[usize], seed: u64) -> Var {
+    /// A seeded standard-normal variable (also used by `ops`' tests).
+    pub(crate) fn randn(shape: &[usize], seed: u64) -> Var {
         use rand::SeedableRng;
         use rand_distr::Distribution;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -666,7 +667,7 @@ mod tests {
         Var::from_tensor(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap()).unwrap()
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)
             .unwrap()
             .abs()

@@ -197,31 +197,8 @@ impl RmsNorm {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{DType, Device, Var};
-
-    fn randn(dims: &[usize], seed: u64) -> Var {
-        use rand::SeedableRng;
-        use rand_distr::Distribution;
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let n: usize = dims.iter().product();
-        let v: Vec<f32> = (0..n)
-            .map(|_| rand_distr::StandardNormal.sample(&mut rng))
-            .collect();
-        Var::from_tensor(&Tensor::from_vec(v, dims, &Device::Cpu).unwrap()).unwrap()
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::model::fused::tests::{max_diff, randn};
+    use candle_core::{DType, Var};
 
     /// `a` and `b` agree within `tol`, and so do the gradients of a weighted
     /// sum of each with respect to every variable in `vars`.
