@@ -275,19 +275,55 @@ fn collect(a: &[String]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Collected states of one side of the split.
+#[derive(Default)]
 struct Data {
-    cond: Tensor,
+    conds: Vec<Vec<f32>>,
     plans: Vec<Vec<[f32; 3]>>,
     facing: Vec<bool>,
 }
 
-fn chosen_err(model: &TrackVla, data: &Data) -> anyhow::Result<(f64, f64, f64)> {
+/// The collected files' states, split by episode: (index + file) % 5 == 0 held out.
+fn load_split(files: &[String]) -> anyhow::Result<(Data, Data)> {
+    let (mut train, mut held) = (Data::default(), Data::default());
+    for (k, file) in files.iter().enumerate() {
+        let m = candle_core::safetensors::load(file, &Device::Cpu)?;
+        let get = |name: &str| m.get(name).with_context(|| format!("{file}: no {name}"));
+        let cond = get("cond")?.to_vec2::<f32>()?;
+        let plan = get("plan")?.to_vec3::<f32>()?;
+        let ep = get("episode")?.to_vec1::<u32>()?;
+        let fa = get("facing")?.to_vec1::<u32>()?;
+        for (i, c) in cond.into_iter().enumerate() {
+            let d = if (ep[i] as usize + k).is_multiple_of(5) {
+                &mut held
+            } else {
+                &mut train
+            };
+            d.conds.push(c);
+            d.plans
+                .push(plan[i].iter().map(|w| [w[0], w[1], w[2]]).collect());
+            d.facing.push(fa[i] == 1);
+        }
+    }
+    eprintln!("train {} held-out {}", train.plans.len(), held.plans.len());
+    Ok((train, held))
+}
+
+fn cond_tensor(d: &Data) -> anyhow::Result<Tensor> {
+    let dim = d.conds.first().map_or(0, |c| c.len());
+    let flat: Vec<f32> = d.conds.iter().flatten().copied().collect();
+    Ok(Tensor::from_vec(flat, (d.conds.len(), dim), &Device::Cpu)?)
+}
+
+/// Mean gap between the chosen plan's and the teacher's last waypoint: all,
+/// target in view, not in view.
+fn chosen_err(model: &TrackVla, data: &Data, conds: &Tensor) -> anyhow::Result<(f64, f64, f64)> {
     let head = model.action_head().context("no head")?;
     let n = data.plans.len();
     let (mut all, mut f, mut nf, mut cf) = (0.0, 0.0, 0.0, 0usize);
     for s in (0..n).step_by(256) {
         let b = (n - s).min(256);
-        let cond = data.cond.narrow(0, s, b)?;
+        let cond = conds.narrow(0, s, b)?;
         let cfg = head.config();
         let noise = Tensor::zeros(
             (b, cfg.num_anchors, cfg.num_waypoints, 3),
@@ -299,8 +335,8 @@ fn chosen_err(model: &TrackVla, data: &Data) -> anyhow::Result<(f64, f64, f64)> 
         for j in 0..b {
             let best = trajs.get(j)?.get(out.best[j])?.to_vec2::<f32>()?;
             let p = &data.plans[s + j];
-            let e =
-                (((best[9][0] - p[9][0]).powi(2) + (best[9][1] - p[9][1]).powi(2)) as f64).sqrt();
+            let last = p.len() - 1;
+            let e = gap(&best[last], &p[last]);
             all += e;
             if data.facing[s + j] {
                 f += e;
@@ -323,41 +359,11 @@ fn fit(a: &[String]) -> anyhow::Result<()> {
     let out = Path::new(&a[3]);
     let steps: usize = a[4].parse()?;
     let lr: f64 = a[5].parse()?;
-    let (mut tr_c, mut tr_p, mut tr_f) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut va_c, mut va_p, mut va_f) = (Vec::new(), Vec::new(), Vec::new());
-    for (k, file) in a[6..].iter().enumerate() {
-        let m = candle_core::safetensors::load(file, &Device::Cpu)?;
-        let cond = m["cond"].to_vec2::<f32>()?;
-        let plan = m["plan"].to_vec3::<f32>()?;
-        let ep = m["episode"].to_vec1::<u32>()?;
-        let fa = m["facing"].to_vec1::<u32>()?;
-        for i in 0..ep.len() {
-            let p: Vec<[f32; 3]> = plan[i].iter().map(|w| [w[0], w[1], w[2]]).collect();
-            let held = (ep[i] as usize + k).is_multiple_of(5);
-            let (c, pp, f) = if held {
-                (&mut va_c, &mut va_p, &mut va_f)
-            } else {
-                (&mut tr_c, &mut tr_p, &mut tr_f)
-            };
-            c.push(Tensor::new(cond[i].as_slice(), &Device::Cpu)?);
-            pp.push(p);
-            f.push(fa[i] == 1);
-        }
-    }
-    let train = Data {
-        cond: Tensor::stack(&tr_c, 0)?,
-        plans: tr_p,
-        facing: tr_f,
-    };
-    let val = Data {
-        cond: Tensor::stack(&va_c, 0)?,
-        plans: va_p,
-        facing: va_f,
-    };
-    eprintln!("train {} held-out {}", train.plans.len(), val.plans.len());
+    let (train, val) = load_split(&a[6..])?;
+    let (train_c, val_c) = (cond_tensor(&train)?, cond_tensor(&val)?);
     let report = |step: usize, model: &TrackVla| -> anyhow::Result<()> {
-        let (v, vf, vn) = chosen_err(model, &val)?;
-        let (t, _, _) = chosen_err(model, &train)?;
+        let (v, vf, vn) = chosen_err(model, &val, &val_c)?;
+        let (t, _, _) = chosen_err(model, &train, &train_c)?;
         println!(
             "step {step}: held-out chosen err {v:.3} (facing {vf:.3}, not {vn:.3}) | train {t:.3}"
         );
@@ -393,9 +399,7 @@ fn fit(a: &[String]) -> anyhow::Result<()> {
     for step in 0..steps {
         opt.set_learning_rate(lr_at(&opts, step));
         let idx: Vec<u32> = (0..64).map(|_| rng.random_range(0..n) as u32).collect();
-        let cond = train
-            .cond
-            .index_select(&Tensor::new(idx.as_slice(), &Device::Cpu)?, 0)?;
+        let cond = train_c.index_select(&Tensor::new(idx.as_slice(), &Device::Cpu)?, 0)?;
         let wps: Vec<&[[f32; 3]]> = idx
             .iter()
             .map(|&i| train.plans[i as usize].as_slice())
@@ -429,25 +433,21 @@ fn fit(a: &[String]) -> anyhow::Result<()> {
 /// teacher's last waypoint (x, y, θ): how much of the plan the condition carries
 /// linearly, on unseen episodes (same split as `fit`).
 fn probe(a: &[String]) -> anyhow::Result<()> {
-    let (mut xt, mut yt, mut xv, mut yv) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for (k, file) in a[2..].iter().enumerate() {
-        let m = candle_core::safetensors::load(file, &Device::Cpu)?;
-        let cond = m["cond"].to_vec2::<f32>()?;
-        let plan = m["plan"].to_vec3::<f32>()?;
-        let ep = m["episode"].to_vec1::<u32>()?;
-        for i in 0..ep.len() {
-            let x: Vec<f64> = cond[i].iter().map(|&v| f64::from(v)).collect();
-            let last = plan[i].last().context("empty plan")?;
-            let y = [last[0], last[1], last[2]].map(f64::from);
-            if (ep[i] as usize + k).is_multiple_of(5) {
-                xv.push(x);
-                yv.push(y);
-            } else {
-                xt.push(x);
-                yt.push(y);
-            }
-        }
-    }
+    let (train, held) = load_split(&a[2..])?;
+    let rows = |d: &Data| -> (Vec<Vec<f64>>, Vec<[f64; 3]>) {
+        let x = d
+            .conds
+            .iter()
+            .map(|c| c.iter().map(|&v| f64::from(v)).collect())
+            .collect();
+        let y = d
+            .plans
+            .iter()
+            .map(|p| p.last().map_or([0.0; 3], |w| w.map(f64::from)))
+            .collect();
+        (x, y)
+    };
+    let ((mut xt, yt), (mut xv, yv)) = (rows(&train), rows(&held));
     // Standardise on the fitting set, then append the intercept.
     let d = xt.first().map_or(0, |r| r.len());
     let n = xt.len().max(1) as f64;
@@ -463,7 +463,6 @@ fn probe(a: &[String]) -> anyhow::Result<()> {
     for r in xt.iter_mut().chain(xv.iter_mut()) {
         r.push(1.0);
     }
-    println!("train {} held-out {}", xt.len(), xv.len());
     for penalty in [1e-3, 1e-2, 1e-1] {
         let mut line = format!("penalty {penalty}:");
         for (c, name) in ["x", "y", "θ"].iter().enumerate() {
