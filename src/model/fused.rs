@@ -522,14 +522,12 @@ impl CustomOp1 for Gelu {
     }
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice(s, l, self.name())?;
-        let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(CHUNK_ELEMS)
-            .zip(x.par_chunks(CHUNK_ELEMS))
-            .for_each(|(y, x)| {
-                for (y, &v) in y.iter_mut().zip(x) {
-                    *y = 0.5 * v * (1.0 + tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v)));
-                }
-            });
+        let w = l.dims().last().copied().unwrap_or(1);
+        let y = par_rows(self.name(), w, [x], |_, y, [x]| {
+            for (y, &v) in y.iter_mut().zip(x) {
+                *y = 0.5 * v * (1.0 + tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v)));
+            }
+        })?;
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
     fn bwd(&self, x: &Tensor, _y: &Tensor, dy: &Tensor) -> candle_core::Result<Option<Tensor>> {
@@ -556,19 +554,14 @@ impl CustomOp2 for GeluGrad {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1, self.name())?;
         let dy = f32_slice(s2, l2, self.name())?;
-        if x.len() != dy.len() {
-            candle_core::bail!("{}: shapes differ", self.name())
-        }
-        let mut dx = vec![0f32; x.len()];
-        dx.par_chunks_mut(CHUNK_ELEMS)
-            .zip(x.par_chunks(CHUNK_ELEMS).zip(dy.par_chunks(CHUNK_ELEMS)))
-            .for_each(|(dx, (x, dy))| {
-                for ((dx, &v), &g) in dx.iter_mut().zip(x).zip(dy) {
-                    let t = tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v));
-                    let du = SQRT_TWO_OVER_PI * (1.0 + 3.0 * 0.044715 * v * v);
-                    *dx = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
-                }
-            });
+        let w = l1.dims().last().copied().unwrap_or(1);
+        let dx = par_rows(self.name(), w, [x, dy], |_, dx, [x, dy]| {
+            for ((dx, &v), &g) in dx.iter_mut().zip(x).zip(dy) {
+                let t = tanh(SQRT_TWO_OVER_PI * v * (1.0 + 0.044715 * v * v));
+                let du = SQRT_TWO_OVER_PI * (1.0 + 3.0 * 0.044715 * v * v);
+                *dx = g * (0.5 * (1.0 + t) + 0.5 * v * (1.0 - t * t) * du);
+            }
+        })?;
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }
