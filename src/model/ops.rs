@@ -272,4 +272,65 @@ mod tests {
         assert!(max_diff(&ours.detach(), &fast) < 1e-5);
         assert_eq!(ours.dtype(), DType::F32);
     }
+
+    /// Half-precision input (the CUDA training path) keeps its dtype and
+    /// matches the f32 path on the same rounded values, gradients included.
+    #[test]
+    fn the_tracked_layer_norm_takes_half_precision_input() {
+        let half =
+            |v: &Var| Var::from_tensor(&v.as_tensor().to_dtype(DType::F16).unwrap()).unwrap();
+        let wide =
+            |v: &Var| Var::from_tensor(&v.as_tensor().to_dtype(DType::F32).unwrap()).unwrap();
+        let (x16, w16, b16) = (
+            half(&randn(&[3, 4, 16], 7)),
+            half(&randn(&[16], 8)),
+            half(&randn(&[16], 9)),
+        );
+        let (x32, w32, b32) = (wide(&x16), wide(&w16), wide(&b16));
+        let ours = LayerNorm::from_weights(w16.as_tensor().clone(), b16.as_tensor().clone(), 1e-6)
+            .forward(x16.as_tensor())
+            .unwrap();
+        assert_eq!(ours.dtype(), DType::F16);
+        let reference =
+            LayerNorm::from_weights(w32.as_tensor().clone(), b32.as_tensor().clone(), 1e-6)
+                .forward(x32.as_tensor())
+                .unwrap();
+        let as32 = |t: &Tensor| t.to_dtype(DType::F32).unwrap();
+        // f16 keeps 11 significant bits: values of a few units to ≈ 1e-2.
+        assert!(max_diff(&as32(&ours), &reference) < 2e-2);
+        let w = randn(ours.dims(), 10);
+        let g16 = (as32(&ours) * w.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g32 = (&reference * w.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (a, b) in [(&x16, &x32), (&w16, &w32), (&b16, &b32)] {
+            let (ga, gb) = (
+                g16.get(a.as_tensor()).unwrap(),
+                g32.get(b.as_tensor()).unwrap(),
+            );
+            assert_eq!(ga.dtype(), DType::F16);
+            let scale = gb
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            let d = max_diff(&as32(ga), gb);
+            assert!(
+                d < 2e-2 * scale.max(1.0),
+                "gradients differ by {d} (largest {scale})"
+            );
+        }
+    }
 }
