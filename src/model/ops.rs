@@ -317,15 +317,7 @@ mod tests {
                 g32.get(b.as_tensor()).unwrap(),
             );
             assert_eq!(ga.dtype(), DType::F16);
-            let scale = gb
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let scale = max_diff(gb, &gb.zeros_like().unwrap());
             let d = max_diff(&as32(ga), gb);
             assert!(
                 d < 2e-2 * scale.max(1.0),
