@@ -33,7 +33,8 @@ fn model() -> Arc<TrackVla> {
 
 /// One in-process server at a time: the tests here measure rates and
 /// timeouts, and two model workers sharing CI's two cores would starve each
-/// other (CI stop 27 saw 9 replies in 2 s with the bench test running beside).
+/// other (CI stop 27 saw 9 replies in 2 s with the other server tests of this
+/// binary running beside it).
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 struct Server {
