@@ -16,7 +16,7 @@ use crate::sim::episode::Task;
 use crate::sim::people::NamedColor;
 use crate::train::data::{collect, encode_frames, CollectOptions, Student, Teacher};
 use crate::train::pretrain::{cell_targets, copy_tower, pretrain_tower, PretrainOptions};
-use crate::train::{kmeans, load_anchors, set_anchors, train, validate, vocab, TrainOptions};
+use crate::train::{kmeans, load_anchors, set_anchors, validate, vocab, TrainOptions};
 
 /// A progress bar over `n` items of a `stage`.
 pub(crate) fn progress(n: usize, stage: &str, unit: &str) -> indicatif::ProgressBar {
@@ -124,6 +124,18 @@ pub struct TrainArgs {
     /// hidden state (training only; 0: SPEC §1's loss alone).
     #[arg(long, default_value_t = 0.0)]
     pub plan_probe: f64,
+    /// γ, the weight of the auxiliary target read-out from the LLM's last
+    /// hidden state: whether the person the instruction describes is in the
+    /// current frame, its bearing and depth, from the renderer's labels
+    /// (training only; 0: none).
+    #[arg(long, default_value_t = 0.0)]
+    pub target_probe: f64,
+    /// At the end, check how much of the instruction's target (seen, bearing)
+    /// the condition carries on the held-out episodes: ridge read-outs fitted
+    /// on this many evenly spaced training samples (0: off). With
+    /// `--stop-after 0` it checks the `--init` checkpoint as it is.
+    #[arg(long, default_value_t = 0)]
+    pub target_check: usize,
     /// Start the projector, LLM and action head from this checkpoint folder
     /// (tensors of the same name and shape; the anchors are fitted anew) and
     /// keep its tokenizer.
@@ -844,6 +856,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         warmup_steps: (a.steps / 30).max(10),
         seed: sample_seed,
         plan_probe: a.plan_probe,
+        target_probe: a.target_probe,
         stop_after: a.stop_after,
         ..Default::default()
     };
@@ -916,12 +929,31 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         drawn_from = drawn.len(),
         "tracking samples with two or more people in view (--choice-repeat)"
     );
+    let targets: Vec<crate::train::target::TargetLabel> = drawn
+        .iter()
+        .map(|t| match data.labels.get(t.current) {
+            Some(l) => crate::train::target::target_label(&t.instruction, l),
+            None => crate::train::target::TargetLabel::Unknown,
+        })
+        .collect();
+    if a.target_probe > 0.0 {
+        let count = |f: fn(&crate::train::target::TargetLabel) -> bool| {
+            targets.iter().filter(|t| f(t)).count()
+        };
+        tracing::info!(
+            seen = count(|t| matches!(t, crate::train::target::TargetLabel::Seen { .. })),
+            unseen = count(|t| *t == crate::train::target::TargetLabel::Unseen),
+            unknown = count(|t| *t == crate::train::target::TargetLabel::Unknown),
+            "target read-out labels (--target-probe)"
+        );
+    }
     let bar = progress(a.steps, "train", "steps");
     let deadline = t_start + Duration::from_secs_f64(a.minutes * 60.0);
-    let rows = train(
+    let rows = crate::train::train_targeted(
         &model,
         &bank,
         &drawn,
+        &targets,
         &data.vqa,
         &topts,
         Some(deadline),
@@ -929,8 +961,8 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             bar.inc(1);
             if r.step % 10 == 0 {
                 bar.set_message(format!(
-                    "loss {:.3} (mse {:.4} bce {:.4} text {:.3} probe {:.4})",
-                    r.loss, r.mse, r.bce, r.text, r.probe
+                    "loss {:.3} (mse {:.4} bce {:.4} text {:.3} probe {:.4} target {:.3})",
+                    r.loss, r.mse, r.bce, r.text, r.probe, r.target
                 ));
             }
             if a.val_every > 0 && (r.step + 1) % a.val_every == 0 {
@@ -973,6 +1005,44 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     );
     let vqa = crate::train::vqa_accuracy(&model, &val_bank, &val.vqa)?;
     eprintln!("held-out VQA: {vqa}");
+    let readout = match a.target_check {
+        0 => None,
+        n => {
+            let label = |t: &crate::train::TrackItem,
+                         labels: &[crate::train::pretrain::FrameLabels]| {
+                match labels.get(t.current) {
+                    Some(l) => (
+                        crate::train::target::target_label(&t.instruction, l),
+                        l.people_in_view() >= 2,
+                    ),
+                    None => (crate::train::target::TargetLabel::Unknown, false),
+                }
+            };
+            let len = data.track.len();
+            let fit: Vec<_> = (0..n.min(len))
+                .map(|i| &data.track[i * len / n.min(len).max(1)])
+                .map(|t| {
+                    let (l, c) = label(t, &data.labels);
+                    (t, l, c)
+                })
+                .collect();
+            let held: Vec<_> = val
+                .track
+                .iter()
+                .map(|t| {
+                    let (l, c) = label(t, &val.labels);
+                    (t, l, c)
+                })
+                .collect();
+            let r = crate::train::target::readout_check(&model, (&bank, fit), (&val_bank, held))?;
+            eprintln!(
+                "target read-out (fit {} / held-out {}): bearing R² {:.3}, MAE {:.3} (constant {:.3}); crowded ({}) MAE {:.3} (constant {:.3}); seen acc {:.3} (majority {:.3})",
+                r.fit_samples, r.held_out_samples, r.bearing_r2, r.bearing_mae, r.const_bearing_mae,
+                r.crowded_samples, r.crowded_bearing_mae, r.crowded_const_bearing_mae, r.seen_acc, r.majority_seen_acc
+            );
+            Some(r)
+        }
+    };
     let pre_last = pre_rows.len().saturating_sub(50);
     let pre_tail = &pre_rows[pre_last..];
     let tail_mean = |f: fn(&crate::train::pretrain::PretrainRow) -> f32| {
@@ -981,6 +1051,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let meta = serde_json::json!({
         "validation": v,
         "vqa": vqa,
+        "target_readout": readout,
         "pretrain": {
             "steps_run": pre_rows.len(), "batch": a.pretrain_batch, "lr": a.pretrain_lr,
             "last50_loss": tail_mean(|r| r.loss), "last50_colour_acc": tail_mean(|r| r.colour_acc),

@@ -12,6 +12,7 @@ pub mod data;
 pub mod drives;
 pub mod kmeans;
 pub mod pretrain;
+pub mod target;
 pub mod tower;
 pub mod vocab;
 
@@ -134,6 +135,10 @@ pub struct TrainOptions {
     /// β: weight of the auxiliary plan read-out ([`PlanProbe`]); 0 trains
     /// with SPEC §1's loss alone.
     pub plan_probe: f64,
+    /// γ: weight of the auxiliary target read-out ([`target::TargetProbe`]:
+    /// whether the instruction's person is in view, its bearing and depth);
+    /// 0: none.
+    pub target_probe: f64,
     /// Stop after this many steps while the schedule still spans `steps`
     /// (replays a run that a time budget stopped early); `None` runs them all.
     pub stop_after: Option<usize>,
@@ -154,6 +159,7 @@ impl Default for TrainOptions {
             t_max: 50,
             seed: 0,
             plan_probe: 0.0,
+            target_probe: 0.0,
             stop_after: None,
         }
     }
@@ -212,6 +218,10 @@ pub struct BatchLoss {
     pub text: f32,
     /// MSE of the plan read-out (0 without one).
     pub probe: f32,
+    /// Loss of the target read-out (0 without one or without labels).
+    pub target: f32,
+    /// Its mean absolute bearing error over the batch's seen targets.
+    pub target_bearing_mae: f32,
 }
 
 /// Planar (x, y) distance of two waypoints, metres.
@@ -233,7 +243,7 @@ pub fn nearest_anchor(anchors: &[Vec<[f32; 3]>], traj: &[[f32; 3]]) -> usize {
 }
 
 /// log(1 + e^x) computed stably with differentiable ops.
-fn softplus(x: &Tensor) -> Result<Tensor> {
+pub(crate) fn softplus(x: &Tensor) -> Result<Tensor> {
     let relu = x.relu()?;
     let log1p = ((x.abs()?.neg()?.exp()? + 1.0)?).log()?;
     Ok((relu + log1p)?)
@@ -324,6 +334,14 @@ pub fn head_loss(
     Ok((mse, bce))
 }
 
+/// The training-only read-outs of a batch's conditions (each `None` when off).
+#[derive(Clone, Copy, Default)]
+pub struct Readouts<'a> {
+    pub plan: Option<&'a PlanProbe>,
+    /// The target read-out and one label per tracking sample of the batch.
+    pub target: Option<(&'a target::TargetProbe, &'a [target::TargetLabel])>,
+}
+
 /// Builds one left-padded batch, runs the LLM once, and computes
 /// L = mean_b[MSE(x̂₀ of the positive anchor, τ_gt) + λ·Σ_i BCE(ŝ_i, s_i)] + α·CE(answer)
 /// (SPEC §1: the BCE is summed over the M anchors, the MSE averaged over the Nw·3 values).
@@ -333,9 +351,13 @@ pub fn batch_loss(
     track: &[&TrackItem],
     vqa: &[&VqaItem],
     opts: &TrainOptions,
-    probe: Option<&PlanProbe>,
+    readouts: Readouts,
     rng: &mut impl Rng,
 ) -> Result<BatchLoss> {
+    let Readouts {
+        plan: probe,
+        target,
+    } = readouts;
     let head = model.action_head().ok_or(Error::NoActionHead)?;
     let llm = model.llm();
     let prompts = model.prompts();
@@ -368,6 +390,7 @@ pub fn batch_loss(
 
     // Tracking: condition = last position of each tracking sample.
     let (mut track_loss, mut mse_v, mut bce_v, mut probe_v) = (None, 0f32, 0f32, 0f32);
+    let (mut target_v, mut target_mae) = (0f32, 0f32);
     if !track.is_empty() {
         let h = h.ok_or_else(|| Error::Invalid("no tracking batch".into()))?;
         let l = h.dim(1)?;
@@ -382,6 +405,13 @@ pub fn batch_loss(
             let aux = (p.forward(&cond)? - gt)?.sqr()?.mean_all()?;
             probe_v = aux.to_scalar::<f32>()?;
             loss = (loss + (aux * opts.plan_probe)?)?;
+        }
+        if let Some((tp, labels)) = target {
+            if let Some(t) = tp.loss(&cond, labels)? {
+                target_v = t.total.to_scalar::<f32>()?;
+                target_mae = t.bearing_mae;
+                loss = (loss + (t.total * opts.target_probe)?)?;
+            }
         }
         track_loss = Some(loss);
     }
@@ -418,6 +448,8 @@ pub fn batch_loss(
         bce: bce_v,
         text: text_v,
         probe: probe_v,
+        target: target_v,
+        target_bearing_mae: target_mae,
     })
 }
 
@@ -510,6 +542,9 @@ pub struct LogRow {
     pub text: f32,
     /// MSE of the plan read-out (0 without one).
     pub probe: f32,
+    /// Loss of the target read-out and its bearing MAE (0 without one).
+    pub target: f32,
+    pub target_bearing_mae: f32,
     pub secs: f64,
 }
 
@@ -522,8 +557,32 @@ pub fn train(
     vqa: &[VqaItem],
     opts: &TrainOptions,
     deadline: Option<std::time::Instant>,
+    on_step: impl FnMut(&LogRow),
+) -> Result<Vec<LogRow>> {
+    train_targeted(model, bank, track, &[], vqa, opts, deadline, on_step)
+}
+
+/// [`train`] with the target read-out: `targets` holds one label per
+/// tracking sample (used when `opts.target_probe` > 0; must then match
+/// `track` in length).
+#[allow(clippy::too_many_arguments)]
+pub fn train_targeted(
+    model: &TrackVla,
+    bank: &FrameBank,
+    track: &[TrackItem],
+    targets: &[target::TargetLabel],
+    vqa: &[VqaItem],
+    opts: &TrainOptions,
+    deadline: Option<std::time::Instant>,
     mut on_step: impl FnMut(&LogRow),
 ) -> Result<Vec<LogRow>> {
+    if opts.target_probe > 0.0 && targets.len() != track.len() {
+        return Err(Error::Invalid(format!(
+            "{} target labels for {} tracking samples",
+            targets.len(),
+            track.len()
+        )));
+    }
     let mut vars: Vec<Var> = trainable_vars(model)?.into_iter().map(|(_, v)| v).collect();
     let probe = match opts.plan_probe > 0.0 {
         true => {
@@ -542,6 +601,14 @@ pub fn train(
         false => None,
     };
     vars.extend(probe.iter().flat_map(PlanProbe::vars));
+    let tprobe = match opts.target_probe > 0.0 {
+        true => Some(target::TargetProbe::new(
+            model.config.llm.hidden_size,
+            model.device(),
+        )?),
+        false => None,
+    };
+    vars.extend(tprobe.iter().flat_map(target::TargetProbe::vars));
     let mut opt = adamw(vars, opts)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed);
     let t0 = std::time::Instant::now();
@@ -553,13 +620,23 @@ pub fn train(
         }
         let lr = lr_at(opts, step);
         opt.set_learning_rate(lr);
-        let tb: Vec<&TrackItem> = (0..opts.batch_track.min(track.len()))
-            .map(|_| &track[rng.random_range(0..track.len())])
+        let ti: Vec<usize> = (0..opts.batch_track.min(track.len()))
+            .map(|_| rng.random_range(0..track.len()))
             .collect();
+        let tb: Vec<&TrackItem> = ti.iter().map(|&i| &track[i]).collect();
+        let tl: Vec<target::TargetLabel> = match &tprobe {
+            Some(_) => ti.iter().map(|&i| targets[i]).collect(),
+            None => Vec::new(),
+        };
         let vb: Vec<&VqaItem> = (0..opts.batch_vqa.min(vqa.len()))
             .map(|_| &vqa[rng.random_range(0..vqa.len())])
             .collect();
-        let l = batch_loss(model, bank, &tb, &vb, opts, probe.as_ref(), &mut rng)?;
+        let tgt = tprobe.as_ref().map(|p| (p, tl.as_slice()));
+        let readouts = Readouts {
+            plan: probe.as_ref(),
+            target: tgt,
+        };
+        let l = batch_loss(model, bank, &tb, &vb, opts, readouts, &mut rng)?;
         opt.backward_step(&l.total)?;
         let row = LogRow {
             step,
@@ -570,6 +647,8 @@ pub fn train(
             bce: l.bce,
             text: l.text,
             probe: l.probe,
+            target: l.target,
+            target_bearing_mae: l.target_bearing_mae,
             secs: t0.elapsed().as_secs_f64(),
         };
         if !row.loss.is_finite() {
@@ -757,7 +836,7 @@ pub fn endpoint_scores(pred: &[[f64; 2]], truth: &[[f32; 3]]) -> (f64, f64, f64)
 
 /// Scales every column but the last (the intercept) of `fit` to zero mean and
 /// unit variance, and applies the same map to `other`.
-fn standardise(fit: &mut [Vec<f64>], other: &mut [Vec<f64>]) {
+pub(crate) fn standardise(fit: &mut [Vec<f64>], other: &mut [Vec<f64>]) {
     let (n, d) = (fit.len().max(1) as f64, fit.first().map_or(0, |r| r.len()));
     for j in 0..d.saturating_sub(1) {
         let mean = fit.iter().map(|r| r[j]).sum::<f64>() / n;
