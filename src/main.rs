@@ -106,7 +106,7 @@ enum Cmd {
     /// Closed-loop evaluation in the simulator: SR/TR/CR (see docs/SIM.md).
     Eval(trackvla::sim::cli::EvalArgs),
     /// Train the tiny TrackVLA in the simulator and write a checkpoint folder.
-    Train(trackvla::train::cli::TrainArgs),
+    Train(Box<trackvla::train::cli::TrainArgs>),
     /// Redraw a loss-curve PNG from training logs (several runs end to end).
     Plot(trackvla::train::cli::PlotArgs),
     /// Re-train a checkpoint's vision tower on frames of many simulator scenes
@@ -244,7 +244,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Cmd::Serve(args) => trackvla::server::cli::serve_main(args)?,
         Cmd::Eval(args) => trackvla::sim::cli::run_eval(args)?,
-        Cmd::Train(args) => trackvla::train::cli::train_main(args)?,
+        Cmd::Train(args) => trackvla::train::cli::train_main(*args)?,
         Cmd::Plot(args) => trackvla::train::cli::plot_main(args)?,
         Cmd::PretrainTower(args) => trackvla::train::tower::pretrain_tower_main(args)?,
         Cmd::VqaEval(args) => trackvla::train::cli::vqa_eval_main(args)?,

@@ -136,6 +136,17 @@ pub struct TrainArgs {
     /// `--stop-after 0` it checks the `--init` checkpoint as it is.
     #[arg(long, default_value_t = 0)]
     pub target_check: usize,
+    /// With `--target-check`: score it on this many fresh DT episodes
+    /// (expert-driven, a seed of their own, encoded by the tower) instead of
+    /// the held-out episodes (0), for more frames where the target is not the
+    /// nearest person.
+    #[arg(long, default_value_t = 0)]
+    pub check_episodes: usize,
+    /// Draw the tracking samples whose described target is not the nearest
+    /// of two or more people in view (the renderer's labels; DT's choice at
+    /// its hardest) this many times as often (1: no change).
+    #[arg(long, default_value_t = 1)]
+    pub not_nearest_repeat: usize,
     /// Start the projector, LLM and action head from this checkpoint folder
     /// (tensors of the same name and shape; the anchors are fitted anew) and
     /// keep its tokenizer.
@@ -929,13 +940,28 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         drawn_from = drawn.len(),
         "tracking samples with two or more people in view (--choice-repeat)"
     );
-    let targets: Vec<crate::train::target::TargetLabel> = drawn
-        .iter()
-        .map(|t| match data.labels.get(t.current) {
-            Some(l) => crate::train::target::target_label(&t.instruction, l),
-            None => crate::train::target::TargetLabel::Unknown,
-        })
-        .collect();
+    let (mut drawn, mut targets) = (drawn, Vec::new());
+    let mut not_nearest = 0usize;
+    for t in std::mem::take(&mut drawn) {
+        let (l, c) = crate::train::target::sample_label(&t, &data.labels);
+        let other = crate::train::target::not_nearest(l, c);
+        not_nearest += usize::from(other);
+        let n = if other {
+            a.not_nearest_repeat.max(1)
+        } else {
+            1
+        };
+        for _ in 0..n {
+            drawn.push(t.clone());
+            targets.push(l);
+        }
+    }
+    tracing::info!(
+        not_nearest,
+        repeat = a.not_nearest_repeat,
+        drawn_from = drawn.len(),
+        "tracking samples whose target is not the nearest of two or more people (--not-nearest-repeat)"
+    );
     if a.target_probe > 0.0 {
         let count = |f: fn(&crate::train::target::TargetLabel) -> bool| {
             targets.iter().filter(|t| f(t)).count()
@@ -1008,16 +1034,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let readout = match a.target_check {
         0 => None,
         n => {
-            let label = |t: &crate::train::TrackItem,
-                         labels: &[crate::train::pretrain::FrameLabels]| {
-                match labels.get(t.current) {
-                    Some(l) => (
-                        crate::train::target::target_label(&t.instruction, l),
-                        l.people_in_view() >= 2,
-                    ),
-                    None => (crate::train::target::TargetLabel::Unknown, false),
-                }
-            };
+            let label = crate::train::target::sample_label;
             let len = data.track.len();
             let fit: Vec<_> = (0..n.min(len))
                 .map(|i| &data.track[i * len / n.min(len).max(1)])
@@ -1026,19 +1043,44 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
                     (t, l, c)
                 })
                 .collect();
-            let held: Vec<_> = val
+            let fresh = match a.check_episodes {
+                0 => None,
+                e => {
+                    let copts = CollectOptions {
+                        tasks: vec![Task::Dt],
+                        episodes: e,
+                        seed: a.seed ^ 0xC4EC_0000_0000,
+                        max_steps: a.max_steps,
+                        perturb: a.perturb,
+                        teacher: a.teacher,
+                        track_stride: 5,
+                        vqa_frames: a.vqa_frames.min(cfg.history_frames),
+                        ..Default::default()
+                    };
+                    let c = collect(&cfg.vision, grid, &copts, || {})?;
+                    let b = encode_frames(&model, &c.crops, 32)?;
+                    Some((c, b))
+                }
+            };
+            let (held_set, held_bank) = match &fresh {
+                Some((c, b)) => (c, b),
+                None => (&val, &val_bank),
+            };
+            let held: Vec<_> = held_set
                 .track
                 .iter()
                 .map(|t| {
-                    let (l, c) = label(t, &val.labels);
+                    let (l, c) = label(t, &held_set.labels);
                     (t, l, c)
                 })
                 .collect();
-            let r = crate::train::target::readout_check(&model, (&bank, fit), (&val_bank, held))?;
+            let r = crate::train::target::readout_check(&model, (&bank, fit), (held_bank, held))?;
             eprintln!(
-                "target read-out (fit {} / held-out {}): bearing R² {:.3}, MAE {:.3} (constant {:.3}); crowded ({}) MAE {:.3} (constant {:.3}); seen acc {:.3} (majority {:.3})",
+                "target read-out (fit {} / held-out {}): bearing R² {:.3}, MAE {:.3} (constant {:.3}); crowded ({}) MAE {:.3} (constant {:.3}); target not the nearest ({}): {:.3} from it, {:.3} from the nearest (the tower's reading, {}: {:.3} / {:.3}); seen acc {:.3} (majority {:.3})",
                 r.fit_samples, r.held_out_samples, r.bearing_r2, r.bearing_mae, r.const_bearing_mae,
-                r.crowded_samples, r.crowded_bearing_mae, r.crowded_const_bearing_mae, r.seen_acc, r.majority_seen_acc
+                r.crowded_samples, r.crowded_bearing_mae, r.crowded_const_bearing_mae,
+                r.not_nearest_samples, r.not_nearest_to_target_mae, r.not_nearest_to_nearest_mae,
+                r.tower_samples, r.tower_to_target_mae, r.tower_to_nearest_mae, r.seen_acc, r.majority_seen_acc
             );
             Some(r)
         }
@@ -1062,6 +1104,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         "perturb": a.perturb, "frames": bank.len(), "val_samples": val.track.len(), "track_samples": data.track.len(),
         "vqa_samples": data.vqa.len(), "steps_run": rows.len(), "options": topts,
         "choice_repeat": a.choice_repeat, "crowded_track_samples": crowded,
+        "not_nearest_repeat": a.not_nearest_repeat, "not_nearest_track_samples": not_nearest,
         "minutes_total": t_start.elapsed().as_secs_f64() / 60.0,
     });
     std::fs::write(

@@ -176,7 +176,8 @@ const K: usize = NamedColor::ALL.len();
 const T_COVER: usize = 0;
 const T_SHIRT: usize = 5;
 const T_PANTS: usize = T_SHIRT + K;
-const T_GLOBAL: usize = T_PANTS + K;
+/// First channel of the frame summary in the tower's target token.
+pub const T_GLOBAL: usize = T_PANTS + K;
 /// Channels of the target token that carry labels.
 pub const TARGET_DIMS: usize = T_GLOBAL + GLOBAL;
 

@@ -205,6 +205,19 @@ pub struct ReadoutCheck {
     pub crowded_bearing_mae: f64,
     pub crowded_const_bearing_mae: f64,
     pub crowded_samples: usize,
+    /// Of those, the ones whose target is not the nearest person (bearings
+    /// more than [`NOT_NEAREST`] apart), and the read-out's mean distance
+    /// from the target's bearing and from the nearest person's: a condition
+    /// that follows whoever is nearest is close to the second.
+    pub not_nearest_samples: usize,
+    pub not_nearest_to_target_mae: f64,
+    pub not_nearest_to_nearest_mae: f64,
+    /// The same two distances for the frozen tower's own reading of the
+    /// instruction's shirt colour ([`tower_bearing`]; DT's samples): what
+    /// the LLM could copy from its input.
+    pub tower_samples: usize,
+    pub tower_to_target_mae: f64,
+    pub tower_to_nearest_mae: f64,
     /// Share of held-out samples (seen or unseen) whose seen / unseen a
     /// ridge read-out of ±1 gets right, and the majority class's share.
     pub seen_acc: f64,
@@ -254,11 +267,47 @@ fn conditions(
     Ok(out)
 }
 
+/// Bearing gap (crop units) beyond which a crowded frame's target is "not
+/// the nearest person" in [`ReadoutCheck`].
+pub const NOT_NEAREST: f64 = 0.2;
+
+/// A sample's target label and [`Crowd`], from its current frame's labels
+/// (`Unknown` and `None` when the bank has no labels for it).
+pub fn sample_label(item: &super::TrackItem, labels: &[FrameLabels]) -> (TargetLabel, Crowd) {
+    let Some(l) = labels.get(item.current) else {
+        return (TargetLabel::Unknown, None);
+    };
+    let n = crate::train::pretrain::NEAREST;
+    let near = match l.global.get(n..n + 2) {
+        Some([seen, b]) if *seen > 0.5 => Some(*b),
+        _ => None,
+    };
+    (
+        target_label(&item.instruction, l),
+        near.filter(|_| l.people_in_view() >= 2),
+    )
+}
+
+/// Whether a sample's target is seen but is not the nearest of the people
+/// in view: where following whoever is nearest goes wrong.
+pub fn not_nearest(label: TargetLabel, crowd: Crowd) -> bool {
+    match (label, crowd) {
+        (TargetLabel::Seen { bearing, .. }, Some(near)) => {
+            (f64::from(near) - f64::from(bearing)).abs() > NOT_NEAREST
+        }
+        _ => false,
+    }
+}
+
+/// Per sample of [`readout_check`]: where its frame shows two or more
+/// people, the bearing of the nearest of them (`None` otherwise).
+pub type Crowd = Option<f32>;
+
 /// One side of [`readout_check`]: the frame bank, the samples, and per
-/// sample its label and whether its frame shows two or more people.
+/// sample its label and [`Crowd`].
 pub type ReadoutSet<'a> = (
     &'a super::FrameBank,
-    Vec<(&'a super::TrackItem, TargetLabel, bool)>,
+    Vec<(&'a super::TrackItem, TargetLabel, Crowd)>,
 );
 
 /// Fits the read-outs on `fit` and scores them on `held_out` (samples
@@ -268,7 +317,7 @@ pub fn readout_check(
     fit: ReadoutSet,
     held_out: ReadoutSet,
 ) -> Result<ReadoutCheck> {
-    let known = |s: &ReadoutSet| -> Vec<(usize, TargetLabel, bool)> {
+    let known = |s: &ReadoutSet| -> Vec<(usize, TargetLabel, Crowd)> {
         s.1.iter()
             .enumerate()
             .filter(|(_, (_, l, _))| *l != TargetLabel::Unknown)
@@ -280,21 +329,57 @@ pub fn readout_check(
     let items_h: Vec<&super::TrackItem> = kh.iter().map(|(i, _, _)| held_out.1[*i].0).collect();
     let xf = conditions(model, fit.0, &items_f, 16)?;
     let xh = conditions(model, held_out.0, &items_h, 16)?;
-    let lf: Vec<(TargetLabel, bool)> = kf.iter().map(|(_, l, c)| (*l, *c)).collect();
-    let lh: Vec<(TargetLabel, bool)> = kh.iter().map(|(_, l, c)| (*l, *c)).collect();
-    score_readout(xf, &lf, xh, &lh)
+    let lf: Vec<(TargetLabel, Crowd)> = kf.iter().map(|(_, l, c)| (*l, *c)).collect();
+    let lh: Vec<(TargetLabel, Crowd)> = kh.iter().map(|(_, l, c)| (*l, *c)).collect();
+    let mut r = score_readout(xf, &lf, xh, &lh)?;
+    // The tower's own answer where the instruction names a shirt colour.
+    let (mut to_t, mut to_n, mut n) = (0f64, 0f64, 0usize);
+    for (it, (l, c)) in items_h.iter().zip(&lh) {
+        let (TargetLabel::Seen { bearing, .. }, Some(near)) = (l, c) else {
+            continue;
+        };
+        if !not_nearest(*l, *c) {
+            continue;
+        }
+        if let Some(b) = tower_bearing(held_out.0, it)? {
+            to_t += (b - bearing).abs() as f64;
+            to_n += (b - near).abs() as f64;
+            n += 1;
+        }
+    }
+    r.tower_samples = n;
+    r.tower_to_target_mae = to_t / n.max(1) as f64;
+    r.tower_to_nearest_mae = to_n / n.max(1) as f64;
+    Ok(r)
+}
+
+/// The bearing the frozen tower reports, in the mean of the current
+/// frame's fine tokens, for the shirt colour the instruction names (its
+/// frame-summary channel, [`crate::train::pretrain::cell_targets`]);
+/// `None` when the instruction names none or the tokens are narrower.
+pub fn tower_bearing(bank: &super::FrameBank, item: &super::TrackItem) -> Result<Option<f32>> {
+    let Some((_, Some(shirt), _)) = described(&item.instruction) else {
+        return Ok(None);
+    };
+    let ch = crate::train::pretrain::T_GLOBAL + 3 * shirt as usize + 1;
+    let fine = bank.tokens(item.current)?.fine;
+    if fine.dim(1)? <= ch {
+        return Ok(None);
+    }
+    let mean = fine.to_dtype(DType::F32)?.mean(0)?;
+    Ok(Some(mean.get(ch)?.to_scalar::<f32>()?))
 }
 
 /// [`readout_check`]'s scores for given features (a trailing 1 in each
 /// row) and their (label, crowded) pairs, none of them `Unknown`.
 pub fn score_readout(
     mut xf: Vec<Vec<f64>>,
-    kf: &[(TargetLabel, bool)],
+    kf: &[(TargetLabel, Crowd)],
     mut xh: Vec<Vec<f64>>,
-    kh: &[(TargetLabel, bool)],
+    kh: &[(TargetLabel, Crowd)],
 ) -> Result<ReadoutCheck> {
     super::standardise(&mut xf, &mut xh);
-    let seen_y = |k: &[(TargetLabel, bool)]| -> Vec<f64> {
+    let seen_y = |k: &[(TargetLabel, Crowd)]| -> Vec<f64> {
         k.iter()
             .map(|(l, _)| match l {
                 TargetLabel::Seen { .. } => 1.0,
@@ -313,7 +398,7 @@ pub fn score_readout(
     let pos = sh.iter().filter(|y| **y > 0.0).count();
     let n_h = sh.len().max(1) as f64;
     // Bearing: seen targets only.
-    let bearing = |k: &[(TargetLabel, bool)], x: &[Vec<f64>]| {
+    let bearing = |k: &[(TargetLabel, Crowd)], x: &[Vec<f64>]| {
         let mut xs = Vec::new();
         let mut ys = Vec::new();
         let mut crowd = Vec::new();
@@ -332,14 +417,22 @@ pub fn score_readout(
     let w = crate::train::pretrain::ridge_fit(&bxf, &byf, 0.1)?;
     let mean = byf.iter().sum::<f64>() / byf.len().max(1) as f64;
     let (mut mae, mut cmae, mut cr, mut ccr, mut nc) = (0f64, 0f64, 0f64, 0f64, 0usize);
+    let (mut other_t, mut other_n, mut other) = (0f64, 0f64, 0usize);
     for ((x, y), c) in bxh.iter().zip(&byh).zip(&bch) {
-        let (e, ce) = ((dot(x, &w) - y).abs(), (mean - y).abs());
+        let p = dot(x, &w);
+        let (e, ce) = ((p - y).abs(), (mean - y).abs());
         mae += e;
         cmae += ce;
-        if *c {
+        if let Some(near) = c {
             cr += e;
             ccr += ce;
             nc += 1;
+            let near = f64::from(*near);
+            if (near - y).abs() > NOT_NEAREST {
+                other_t += e;
+                other_n += (p - near).abs();
+                other += 1;
+            }
         }
     }
     let nb = byh.len().max(1) as f64;
@@ -352,8 +445,12 @@ pub fn score_readout(
         crowded_bearing_mae: cr / nc.max(1) as f64,
         crowded_const_bearing_mae: ccr / nc.max(1) as f64,
         crowded_samples: nc,
+        not_nearest_samples: other,
+        not_nearest_to_target_mae: other_t / other.max(1) as f64,
+        not_nearest_to_nearest_mae: other_n / other.max(1) as f64,
         seen_acc: right as f64 / n_h,
         majority_seen_acc: pos.max(sh.len() - pos) as f64 / n_h,
+        ..Default::default()
     })
 }
 
@@ -511,7 +608,7 @@ mod tests {
                     },
                     false => TargetLabel::Unseen,
                 };
-                k.push((l, j.is_multiple_of(3)));
+                k.push((l, j.is_multiple_of(3).then_some(-b)));
             }
             (x, k)
         };
@@ -524,10 +621,45 @@ mod tests {
             r.crowded_samples > 10 && r.crowded_bearing_mae < 0.1,
             "{r:?}"
         );
+        assert!(r.not_nearest_samples > 5, "{r:?}");
+        assert!(r.not_nearest_to_target_mae < 0.5 * r.not_nearest_to_nearest_mae);
         let (xf, kf) = make(300, 0, false);
         let (xh, kh) = make(100, 1000, false);
         let r = score_readout(xf, &kf, xh, &kh)?;
         assert!(r.bearing_r2 < 0.2 && r.seen_acc < 0.9, "{r:?}");
+        Ok(())
+    }
+    /// The tower's reading is the named shirt colour's bearing channel,
+    /// averaged over the fine tokens; none without a shirt colour.
+    #[test]
+    fn tower_bearing_reads_the_named_colour_slot() -> Result<()> {
+        let dev = candle_core::Device::Cpu;
+        let c = crate::train::pretrain::TARGET_DIMS;
+        let blue = NamedColor::ALL
+            .iter()
+            .position(|x| *x == NamedColor::Blue)
+            .unwrap_or(0);
+        let ch = crate::train::pretrain::T_GLOBAL + 3 * blue + 1;
+        let mut v = vec![0f32; 4 * c];
+        for (cell, b) in [0.2f32, 0.4, 0.6, 0.8].iter().enumerate() {
+            v[cell * c + ch] = *b;
+            v[cell * c + ch - 3] = 9.0; // the slot before: another colour's
+        }
+        let mut bank = super::super::FrameBank::default();
+        bank.fine.push(Tensor::from_vec(v, (4, c), &dev)?);
+        bank.coarse.push(Tensor::zeros((1, c), DType::F32, &dev)?);
+        let item = |instruction: &str| super::super::TrackItem {
+            history: Vec::new(),
+            current: 0,
+            instruction: instruction.to_string(),
+            waypoints: Vec::new(),
+        };
+        let b = tower_bearing(
+            &bank,
+            &item("Follow the man in the blue shirt and red pants"),
+        )?;
+        assert!(b.is_some_and(|b| (b - 0.5).abs() < 1e-6), "{b:?}");
+        assert_eq!(tower_bearing(&bank, &item("Follow the man"))?, None);
         Ok(())
     }
 }
