@@ -109,31 +109,23 @@ pub struct TargetLoss {
     pub labelled: usize,
 }
 
-/// The read-out: `(B, D)` condition → (seen logit, bearing, ln depth − 1).
-pub struct TargetProbe {
-    w: Var,
-    b: Var,
-}
+/// The read-out: `(B, D)` condition → (seen logit, bearing, ln depth − 1),
+/// the same zero-initialised linear map as the plan read-out.
+pub struct TargetProbe(super::PlanProbe);
 
 impl TargetProbe {
     /// A zero read-out from a condition of width `d`.
     pub fn new(d: usize, dev: &candle_core::Device) -> Result<Self> {
-        Ok(Self {
-            w: Var::zeros((d, 3), DType::F32, dev)?,
-            b: Var::zeros(3, DType::F32, dev)?,
-        })
+        Ok(Self(super::PlanProbe::new(d, 3, dev)?))
     }
 
     pub fn vars(&self) -> Vec<Var> {
-        vec![self.w.clone(), self.b.clone()]
+        self.0.vars()
     }
 
     /// `(B, D)` conditions → `(B, 3)`.
     pub fn forward(&self, cond: &Tensor) -> Result<Tensor> {
-        Ok(cond
-            .to_dtype(DType::F32)?
-            .matmul(self.w.as_tensor())?
-            .broadcast_add(self.b.as_tensor())?)
+        self.0.forward(cond)
     }
 
     /// The read-out's loss over the samples with a label (`None` when no
