@@ -695,6 +695,47 @@ pub struct Validation {
     pub cond_r2_heading: f64,
 }
 
+/// One inference-path step (zero noise) for each of `items`, in one batch.
+pub(crate) fn track_items(
+    model: &TrackVla,
+    bank: &FrameBank,
+    items: &[&TrackItem],
+) -> Result<Vec<crate::model::TrackOutput>> {
+    let hists: Vec<Vec<crate::model::FrameTokens>> = items
+        .iter()
+        .map(|it| it.history.iter().map(|i| bank.tokens(*i)).collect())
+        .collect::<Result<_>>()?;
+    let currents: Vec<crate::model::FrameTokens> = items
+        .iter()
+        .map(|it| bank.tokens(it.current))
+        .collect::<Result<_>>()?;
+    let reqs: Vec<crate::model::TrackRequest> = items
+        .iter()
+        .zip(hists.iter().zip(&currents))
+        .map(|(it, (h, c))| crate::model::TrackRequest {
+            history: h,
+            current: c,
+            instruction: &it.instruction,
+            noise: crate::model::Noise::Zero,
+        })
+        .collect();
+    model.track_batch(&reqs)
+}
+
+/// A step's condition (the LLM's last hidden state) as ridge features, a
+/// trailing 1 appended for the intercept.
+pub(crate) fn condition_features(out: &crate::model::TrackOutput) -> Result<Vec<f64>> {
+    let mut c: Vec<f64> = out
+        .last_hidden
+        .to_dtype(DType::F32)?
+        .to_vec1::<f32>()?
+        .into_iter()
+        .map(f64::from)
+        .collect();
+    c.push(1.0);
+    Ok(c)
+}
+
 /// Runs [`Validation`] over `items` in batches of `batch`.
 pub fn validate(
     model: &TrackVla,
@@ -710,9 +751,6 @@ pub fn validate(
         .into_iter()
         .map(|a| a.into_iter().map(|w| [w[0], w[1], w[2]]).collect())
         .collect();
-    let frames: Vec<crate::model::FrameTokens> = (0..bank.len())
-        .map(|i| bank.tokens(i))
-        .collect::<Result<_>>()?;
     let n = items.len();
     if n == 0 {
         return Ok(Validation::default());
@@ -724,31 +762,10 @@ pub fn validate(
     let (mut heading, mut heading_pred) = (Vec::with_capacity(n), Vec::with_capacity(n));
     let mid = |w: &[[f32; 3]]| w.get(w.len() / 2).copied().unwrap_or([0.0; 3]);
     let mut perr = 0f64;
-    for chunk in items.chunks(batch.max(1)) {
-        let hists: Vec<Vec<crate::model::FrameTokens>> = chunk
-            .iter()
-            .map(|it| it.history.iter().map(|i| frames[*i].clone()).collect())
-            .collect();
-        let reqs: Vec<crate::model::TrackRequest> = chunk
-            .iter()
-            .zip(&hists)
-            .map(|(it, h)| crate::model::TrackRequest {
-                history: h,
-                current: &frames[it.current],
-                instruction: &it.instruction,
-                noise: crate::model::Noise::Zero,
-            })
-            .collect();
-        for (it, out) in chunk.iter().zip(model.track_batch(&reqs)?) {
-            let mut c: Vec<f64> = out
-                .last_hidden
-                .to_dtype(DType::F32)?
-                .to_vec1::<f32>()?
-                .into_iter()
-                .map(f64::from)
-                .collect();
-            c.push(1.0);
-            conds.push(c);
+    let refs: Vec<&TrackItem> = items.iter().collect();
+    for chunk in refs.chunks(batch.max(1)) {
+        for (it, out) in chunk.iter().zip(track_items(model, bank, chunk)?) {
+            conds.push(condition_features(&out)?);
             lateral.push(last(&it.waypoints)[1] as f64);
             heading.push(mid(&it.waypoints)[2] as f64);
             heading_pred.push(mid(&out.best)[2] as f64);

@@ -37,6 +37,13 @@ pub struct PersonLabel {
 }
 
 impl PersonLabel {
+    /// Whether two labels are the same person: every cell a person covers
+    /// carries the same label (appearance and depth).
+    pub fn same(&self, other: &PersonLabel) -> bool {
+        (self.shirt, self.pants, self.man, self.depth.to_bits())
+            == (other.shirt, other.pants, other.man, other.depth.to_bits())
+    }
+
     pub fn new(a: &Appearance, depth: f32) -> Self {
         let idx = |c: NamedColor| NamedColor::ALL.iter().position(|x| *x == c).unwrap_or(0) as u8;
         Self {
@@ -67,14 +74,18 @@ impl FrameLabels {
     /// whom to follow. A person is its label (appearance and depth), which
     /// every cell it covers shares.
     pub fn people_in_view(&self) -> usize {
-        let mut seen: Vec<(u8, u8, bool, u32)> = Vec::new();
+        self.people().len()
+    }
+
+    /// The distinct people covering at least one cell, in cell order.
+    pub fn people(&self) -> Vec<PersonLabel> {
+        let mut seen: Vec<PersonLabel> = Vec::new();
         for p in self.who.iter().flatten() {
-            let key = (p.shirt, p.pants, p.man, p.depth.to_bits());
-            if !seen.contains(&key) {
-                seen.push(key);
+            if !seen.iter().any(|q| q.same(p)) {
+                seen.push(*p);
             }
         }
-        seen.len()
+        seen
     }
 }
 

@@ -68,13 +68,7 @@ pub fn target_label(instruction: &str, l: &FrameLabels) -> TargetLabel {
             && shirt.is_none_or(|s| p.shirt == s)
             && pants.is_none_or(|s| p.pants == s)
     };
-    let key = |p: &PersonLabel| (p.shirt, p.pants, p.man, p.depth.to_bits());
-    let mut people: Vec<PersonLabel> = Vec::new();
-    for p in l.who.iter().flatten() {
-        if !people.iter().any(|q| key(q) == key(p)) {
-            people.push(*p);
-        }
-    }
+    let people = l.people();
     let fitting: Vec<&PersonLabel> = people.iter().filter(|p| fits(p)).collect();
     let target = match fitting.as_slice() {
         [] => return TargetLabel::Unseen,
@@ -85,7 +79,7 @@ pub fn target_label(instruction: &str, l: &FrameLabels) -> TargetLabel {
     let g = (n as f64).sqrt().round().max(1.0) as usize;
     let (mut sum, mut weight) = (0f32, 0f32);
     for (j, p) in l.who.iter().enumerate() {
-        if p.is_some_and(|p| key(&p) == key(&target)) {
+        if p.is_some_and(|p| p.same(&target)) {
             let w = l.cover.get(j).copied().unwrap_or(0.0).max(1e-3);
             sum += w * (2.0 * ((j % g) as f32 + 0.5) / g as f32 - 1.0);
             weight += w;
@@ -226,34 +220,8 @@ fn conditions(
 ) -> Result<Vec<Vec<f64>>> {
     let mut out = Vec::with_capacity(items.len());
     for chunk in items.chunks(batch.max(1)) {
-        let hists: Vec<Vec<crate::model::FrameTokens>> = chunk
-            .iter()
-            .map(|it| it.history.iter().map(|i| bank.tokens(*i)).collect())
-            .collect::<Result<_>>()?;
-        let currents: Vec<crate::model::FrameTokens> = chunk
-            .iter()
-            .map(|it| bank.tokens(it.current))
-            .collect::<Result<_>>()?;
-        let reqs: Vec<crate::model::TrackRequest> = chunk
-            .iter()
-            .zip(hists.iter().zip(&currents))
-            .map(|(it, (h, c))| crate::model::TrackRequest {
-                history: h,
-                current: c,
-                instruction: &it.instruction,
-                noise: crate::model::Noise::Zero,
-            })
-            .collect();
-        for o in model.track_batch(&reqs)? {
-            let mut c: Vec<f64> = o
-                .last_hidden
-                .to_dtype(DType::F32)?
-                .to_vec1::<f32>()?
-                .into_iter()
-                .map(f64::from)
-                .collect();
-            c.push(1.0);
-            out.push(c);
+        for o in super::track_items(model, bank, chunk)? {
+            out.push(super::condition_features(&o)?);
         }
     }
     Ok(out)
