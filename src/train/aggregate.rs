@@ -455,6 +455,28 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// `--extra-episodes` caches a split with no held-out frames, and appends
+    /// its samples to a loaded aggregate, which has labels but no crops.
+    #[test]
+    fn an_empty_held_out_split_loads_and_appends_after_the_loaded_frames() {
+        let dir = std::env::temp_dir().join(format!("trackvla-agg-extra-{}", std::process::id()));
+        let key = serde_json::json!({"extra": true});
+        let (data, bank) = split(5, 0.0);
+        let empty = (Collected::default(), FrameBank::default());
+        save(&dir, &key, (&data, &bank), (&empty.0, &empty.1)).unwrap();
+        let mut agg = load(&dir, &key, DType::F32).unwrap().expect("same key loads");
+        assert!(agg.val.track.is_empty() && agg.val_bank.is_empty());
+        assert!(agg.data.crops.is_empty());
+        let (more, _) = split(3, 100.0);
+        agg.data.append(more);
+        assert_eq!(agg.data.labels.len(), 8);
+        let t = &agg.data.track[1];
+        assert_eq!((t.history.clone(), t.current), (vec![5, 6], 7));
+        assert_eq!(agg.data.vqa[1].frames, vec![5, 7]);
+        assert_eq!(agg.data.labels[t.current].global, vec![100.0; 3]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     #[test]
     fn tower_hash_sees_a_changed_weight_not_the_order() {
         let t = |v: Vec<f32>| Tensor::from_vec(v, 2, &Device::Cpu).unwrap();

@@ -16,7 +16,7 @@ use crate::sim::episode::Task;
 use crate::sim::people::NamedColor;
 use crate::train::data::{collect, encode_frames, CollectOptions, Student, Teacher};
 use crate::train::pretrain::{cell_targets, copy_tower, pretrain_tower, PretrainOptions};
-use crate::train::{kmeans, load_anchors, set_anchors, validate, vocab, TrainOptions};
+use crate::train::{kmeans, load_anchors, set_anchors, validate, vocab, FrameBank, TrainOptions};
 
 /// A progress bar over `n` items of a `stage`.
 pub(crate) fn progress(n: usize, stage: &str, unit: &str) -> indicatif::ProgressBar {
@@ -199,6 +199,19 @@ pub struct TrainArgs {
     /// (≈ 38 minutes of a run on k3's aggregate).
     #[arg(long, requires = "tower")]
     pub data_cache: Option<PathBuf>,
+    /// More expert episodes per task of `--extra-tasks` (another seed),
+    /// appended to the aggregate: many distinct scenes and targets for the
+    /// instruction's choice among people at the cost of collection and
+    /// encoding alone, without changing the `--data-cache` key (needs `--tower`).
+    #[arg(long, default_value_t = 0, requires = "tower")]
+    pub extra_episodes: usize,
+    /// Tasks of `--extra-episodes` (comma-separated).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Task::Dt])]
+    pub extra_tasks: Vec<Task>,
+    /// Cache of the `--extra-episodes` and their tokens (as `--data-cache`,
+    /// under its own key).
+    #[arg(long, requires = "extra_episodes")]
+    pub extra_cache: Option<PathBuf>,
     /// Episode seed of the closed-loop check (disjoint from training and
     /// from the evaluation's seed 1000).
     #[arg(long, default_value_t = 4242)]
@@ -587,6 +600,65 @@ fn aggregate_key(
     }))
 }
 
+/// The `--extra-episodes` (expert-driven, `--extra-tasks`, their own seed)
+/// and their tokens from `tower`'s frozen tower (crops dropped): loaded from
+/// `--extra-cache` when written there under the same options and tower,
+/// else collected, encoded and written there.
+fn extra_aggregate(
+    a: &TrainArgs,
+    cfg: &TrackVlaConfig,
+    grid: usize,
+    copts: &CollectOptions,
+    tower: &crate::model::TrackVla,
+) -> anyhow::Result<(crate::train::data::Collected, FrameBank)> {
+    let eopts = CollectOptions {
+        tasks: a.extra_tasks.clone(),
+        episodes: a.extra_episodes,
+        seed: a.seed ^ 0xE47A_0000_0000,
+        student: None,
+        replay: None,
+        ..copts.clone()
+    };
+    let named: Vec<(String, candle_core::Tensor)> = crate::train::pretrain::tower_vars(tower)?
+        .into_iter()
+        .map(|(k, v)| (k, v.as_tensor().clone()))
+        .collect();
+    let key = serde_json::json!({
+        "extra": true,
+        "tower": crate::train::aggregate::tensors_hash(&named)?,
+        "vision": cfg.vision, "pooling": cfg.pooling, "history_frames": cfg.history_frames,
+        "tasks": eopts.tasks, "episodes": eopts.episodes, "seed": eopts.seed,
+        "max_steps": eopts.max_steps, "perturb": eopts.perturb, "teacher": eopts.teacher,
+        "vqa_frames": eopts.vqa_frames, "track_stride": eopts.track_stride,
+        "vqa_stride": eopts.vqa_stride,
+    });
+    if let Some(dir) = &a.extra_cache {
+        if let Some(agg) = crate::train::aggregate::load(dir, &key, tower.dtype())? {
+            tracing::info!(dir = %dir.display(), "loaded the cached extra episodes");
+            return Ok((agg.data, agg.bank));
+        }
+    }
+    let bar = progress(eopts.episodes * eopts.tasks.len(), "extra", "episodes");
+    let mut data = collect(&cfg.vision, grid, &eopts, || bar.inc(1))?;
+    bar.finish();
+    let bar = progress(data.crops.len(), "encode", "frames");
+    let mut bank = FrameBank::default();
+    for chunk in data.crops.chunks(32) {
+        let refs: Vec<&image::RgbImage> = chunk.iter().collect();
+        let px = crate::train::pretrain::crops_to_pixels(&refs, tower)?;
+        bank.push_encoded(&tower.encode_pixels(px)?)?;
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish();
+    if let Some(dir) = &a.extra_cache {
+        let empty = (crate::train::data::Collected::default(), FrameBank::default());
+        crate::train::aggregate::save(dir, &key, (&data, &bank), (&empty.0, &empty.1))?;
+        tracing::info!(dir = %dir.display(), "cached the extra episodes and their tokens");
+    }
+    data.crops = Vec::new();
+    Ok((data, bank))
+}
+
 /// Steps per driver block of a DAgger episode (in the drive cache's key too).
 const DAGGER_BLOCK: usize = 10;
 
@@ -649,6 +721,10 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         secs = t_start.elapsed().as_secs_f64(),
         "collected"
     );
+    let extra = match a.extra_episodes {
+        0 => None,
+        _ => Some(extra_aggregate(&a, &cfg, grid, &copts, &collector)?),
+    };
 
     // Vision tower pre-training on the collected frames, then frozen.
     std::fs::create_dir_all(&a.out)?;
@@ -699,6 +775,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     let corpus: Vec<String> = base_corpus()
         .into_iter()
         .chain(data.texts.iter().cloned())
+        .chain(extra.iter().flat_map(|(e, _)| e.texts.iter().cloned()))
         .collect();
     // Starting from a checkpoint keeps its vocabulary, so its embeddings line up.
     let tok_json = match &a.init {
@@ -753,6 +830,17 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     };
     // The crops are in the banks now.
     data.crops = Vec::new();
+    if let Some((e, b)) = extra {
+        tracing::info!(
+            frames = e.labels.len(),
+            track = e.track.len(),
+            vqa = e.vqa.len(),
+            "appended the extra expert episodes"
+        );
+        data.append(e);
+        bank.coarse.extend(b.coarse);
+        bank.fine.extend(b.fine);
+    }
     if a.oracle_tokens {
         let c = cfg.vision.hidden_size;
         for (b, labels) in [(&mut bank, &data.labels), (&mut val_bank, &val.labels)] {

@@ -157,9 +157,10 @@ pub struct Collected {
 }
 
 impl Collected {
-    /// Appends `p`, renumbering its frame ids after the frames already here.
+    /// Appends `p`, renumbering its frame ids after the frames already here
+    /// (counted by their labels, which a loaded aggregate keeps without its crops).
     pub fn append(&mut self, p: Collected) {
-        let off = self.crops.len();
+        let off = self.labels.len();
         self.crops.extend(p.crops);
         self.labels.extend(p.labels);
         self.track.extend(p.track.into_iter().map(|mut t| {
