@@ -464,7 +464,9 @@ mod tests {
         let (data, bank) = split(5, 0.0);
         let empty = (Collected::default(), FrameBank::default());
         save(&dir, &key, (&data, &bank), (&empty.0, &empty.1)).unwrap();
-        let mut agg = load(&dir, &key, DType::F32).unwrap().expect("same key loads");
+        let mut agg = load(&dir, &key, DType::F32)
+            .unwrap()
+            .expect("same key loads");
         assert!(agg.val.track.is_empty() && agg.val_bank.is_empty());
         assert!(agg.data.crops.is_empty());
         let (more, _) = split(3, 100.0);

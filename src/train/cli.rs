@@ -651,7 +651,10 @@ fn extra_aggregate(
     }
     bar.finish();
     if let Some(dir) = &a.extra_cache {
-        let empty = (crate::train::data::Collected::default(), FrameBank::default());
+        let empty = (
+            crate::train::data::Collected::default(),
+            FrameBank::default(),
+        );
         crate::train::aggregate::save(dir, &key, (&data, &bank), (&empty.0, &empty.1))?;
         tracing::info!(dir = %dir.display(), "cached the extra episodes and their tokens");
     }
@@ -1164,11 +1167,12 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
                 .collect();
             let r = crate::train::target::readout_check(&model, (&bank, fit), (held_bank, held))?;
             eprintln!(
-                "target read-out (fit {} / held-out {}): bearing R² {:.3}, MAE {:.3} (constant {:.3}); crowded ({}) MAE {:.3} (constant {:.3}); target not the nearest ({}): {:.3} from it, {:.3} from the nearest (the tower's reading, {}: {:.3} / {:.3}); seen acc {:.3} (majority {:.3})",
+                "target read-out (fit {} / held-out {}): bearing R² {:.3}, MAE {:.3} (constant {:.3}); crowded ({}) MAE {:.3} (constant {:.3}); target not the nearest ({}): {:.3} from it, {:.3} from the nearest (the tower's reading, {}: {:.3} / {:.3}); seen acc {:.3} (majority {:.3}); ln depth R² {:.3}, MAE {:.3} (constant {:.3})",
                 r.fit_samples, r.held_out_samples, r.bearing_r2, r.bearing_mae, r.const_bearing_mae,
                 r.crowded_samples, r.crowded_bearing_mae, r.crowded_const_bearing_mae,
                 r.not_nearest_samples, r.not_nearest_to_target_mae, r.not_nearest_to_nearest_mae,
-                r.tower_samples, r.tower_to_target_mae, r.tower_to_nearest_mae, r.seen_acc, r.majority_seen_acc
+                r.tower_samples, r.tower_to_target_mae, r.tower_to_nearest_mae, r.seen_acc, r.majority_seen_acc,
+                r.depth_r2, r.depth_mae, r.const_depth_mae
             );
             Some(r)
         }

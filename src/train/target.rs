@@ -204,6 +204,13 @@ pub struct ReadoutCheck {
     pub tower_samples: usize,
     pub tower_to_target_mae: f64,
     pub tower_to_nearest_mae: f64,
+    /// R² of the seen target's ln depth on the held-out samples, its mean
+    /// absolute error (ln m) there and the constant's: whether the
+    /// condition carries how far the target is, which the plan's forward
+    /// extent needs (docs/TRAINING.md, sessions 19 and 25).
+    pub depth_r2: f64,
+    pub depth_mae: f64,
+    pub const_depth_mae: f64,
     /// Share of held-out samples (seen or unseen) whose seen / unseen a
     /// ridge read-out of ±1 gets right, and the majority class's share.
     pub seen_acc: f64,
@@ -395,8 +402,34 @@ pub fn score_readout(
             }
         }
     }
+    // Depth: seen targets only, as the bearing.
+    let depth = |k: &[(TargetLabel, Crowd)], x: &[Vec<f64>]| {
+        k.iter()
+            .zip(x)
+            .filter_map(|((l, _), xi)| match l {
+                TargetLabel::Seen { ln_depth, .. } => Some((xi.clone(), f64::from(*ln_depth))),
+                _ => None,
+            })
+            .unzip::<_, _, Vec<_>, Vec<_>>()
+    };
+    let (dxf, dyf) = depth(kf, &xf);
+    let (dxh, dyh) = depth(kh, &xh);
+    let depth_r2 = crate::train::pretrain::ridge_r2((&dxf, &dyf), (&dxh, &dyh), 0.1)?;
+    let wd = crate::train::pretrain::ridge_fit(&dxf, &dyf, 0.1)?;
+    let dmean = dyf.iter().sum::<f64>() / dyf.len().max(1) as f64;
+    let nd = dyh.len().max(1) as f64;
+    let depth_mae = dxh
+        .iter()
+        .zip(&dyh)
+        .map(|(x, y)| (dot(x, &wd) - y).abs())
+        .sum::<f64>()
+        / nd;
+    let const_depth_mae = dyh.iter().map(|y| (dmean - y).abs()).sum::<f64>() / nd;
     let nb = byh.len().max(1) as f64;
     Ok(ReadoutCheck {
+        depth_r2,
+        depth_mae,
+        const_depth_mae,
         fit_samples: kf.len(),
         held_out_samples: kh.len(),
         bearing_r2: r2,
@@ -554,17 +587,19 @@ mod tests {
                 let b = ((j * 37) % 41) as f32 / 20.0 - 1.0;
                 let seen = !j.is_multiple_of(4);
                 let noise = |m: usize| ((j * 7919 + m * 104729) % 1009) as f64 / 504.5 - 1.0;
+                let d = ((j * 53) % 29) as f32 / 14.0 - 1.0;
                 let code = if signal { f64::from(b) } else { noise(9) };
+                let dcode = if signal { f64::from(d) } else { noise(13) };
                 let flag = if signal {
                     f64::from(u8::from(seen))
                 } else {
                     noise(11)
                 };
-                x.push(vec![code, flag, noise(1), noise(2), noise(3), 1.0]);
+                x.push(vec![code, flag, dcode, noise(1), noise(2), noise(3), 1.0]);
                 let l = match seen {
                     true => TargetLabel::Seen {
                         bearing: b,
-                        ln_depth: 0.0,
+                        ln_depth: d,
                     },
                     false => TargetLabel::Unseen,
                 };
@@ -583,10 +618,16 @@ mod tests {
         );
         assert!(r.not_nearest_samples > 5, "{r:?}");
         assert!(r.not_nearest_to_target_mae < 0.5 * r.not_nearest_to_nearest_mae);
+        assert!(r.depth_r2 > 0.95, "{r:?}");
+        assert!(r.depth_mae < 0.2 * r.const_depth_mae, "{r:?}");
         let (xf, kf) = make(300, 0, false);
         let (xh, kh) = make(100, 1000, false);
         let r = score_readout(xf, &kf, xh, &kh)?;
         assert!(r.bearing_r2 < 0.2 && r.seen_acc < 0.9, "{r:?}");
+        assert!(
+            r.depth_r2 < 0.2 && r.depth_mae > 0.8 * r.const_depth_mae,
+            "{r:?}"
+        );
         Ok(())
     }
     /// The tower's reading is the named shirt colour's bearing channel,
