@@ -575,10 +575,6 @@ fn aggregate_key(
     copts: &CollectOptions,
     tower: &crate::model::TrackVla,
 ) -> anyhow::Result<serde_json::Value> {
-    let named: Vec<(String, candle_core::Tensor)> = crate::train::pretrain::tower_vars(tower)?
-        .into_iter()
-        .map(|(k, v)| (k, v.as_tensor().clone()))
-        .collect();
     let dagger = a
         .dagger
         .iter()
@@ -590,7 +586,7 @@ fn aggregate_key(
         })
         .collect::<crate::error::Result<Vec<_>>>()?;
     Ok(serde_json::json!({
-        "tower": crate::train::aggregate::tensors_hash(&named)?,
+        "tower": tower_hash(tower)?,
         "vision": cfg.vision, "pooling": cfg.pooling, "history_frames": cfg.history_frames,
         "tasks": copts.tasks, "episodes": copts.episodes, "seed": copts.seed,
         "max_steps": copts.max_steps, "perturb": copts.perturb, "teacher": copts.teacher,
@@ -619,13 +615,9 @@ fn extra_aggregate(
         replay: None,
         ..copts.clone()
     };
-    let named: Vec<(String, candle_core::Tensor)> = crate::train::pretrain::tower_vars(tower)?
-        .into_iter()
-        .map(|(k, v)| (k, v.as_tensor().clone()))
-        .collect();
     let key = serde_json::json!({
         "extra": true,
-        "tower": crate::train::aggregate::tensors_hash(&named)?,
+        "tower": tower_hash(tower)?,
         "vision": cfg.vision, "pooling": cfg.pooling, "history_frames": cfg.history_frames,
         "tasks": eopts.tasks, "episodes": eopts.episodes, "seed": eopts.seed,
         "max_steps": eopts.max_steps, "perturb": eopts.perturb, "teacher": eopts.teacher,
@@ -641,15 +633,7 @@ fn extra_aggregate(
     let bar = progress(eopts.episodes * eopts.tasks.len(), "extra", "episodes");
     let mut data = collect(&cfg.vision, grid, &eopts, || bar.inc(1))?;
     bar.finish();
-    let bar = progress(data.crops.len(), "encode", "frames");
-    let mut bank = FrameBank::default();
-    for chunk in data.crops.chunks(32) {
-        let refs: Vec<&image::RgbImage> = chunk.iter().collect();
-        let px = crate::train::pretrain::crops_to_pixels(&refs, tower)?;
-        bank.push_encoded(&tower.encode_pixels(px)?)?;
-        bar.inc(chunk.len() as u64);
-    }
-    bar.finish();
+    let bank = encode_frames(tower, &data.crops, 32)?;
     if let Some(dir) = &a.extra_cache {
         let empty = (
             crate::train::data::Collected::default(),
@@ -660,6 +644,15 @@ fn extra_aggregate(
     }
     data.crops = Vec::new();
     Ok((data, bank))
+}
+
+/// The frozen tower's content hash, which names the tokens a cache holds.
+fn tower_hash(tower: &crate::model::TrackVla) -> anyhow::Result<String> {
+    let named: Vec<(String, candle_core::Tensor)> = crate::train::pretrain::tower_vars(tower)?
+        .into_iter()
+        .map(|(k, v)| (k, v.as_tensor().clone()))
+        .collect();
+    Ok(crate::train::aggregate::tensors_hash(&named)?)
 }
 
 /// Steps per driver block of a DAgger episode (in the drive cache's key too).
