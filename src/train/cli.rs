@@ -585,15 +585,42 @@ fn aggregate_key(
             }))
         })
         .collect::<crate::error::Result<Vec<_>>>()?;
-    Ok(serde_json::json!({
+    let mut key = collection_key(cfg, copts, tower)?;
+    key.extend([
+        (
+            "val_episodes".to_string(),
+            serde_json::json!(a.val_episodes),
+        ),
+        ("dagger".to_string(), serde_json::json!(dagger)),
+        (
+            "dagger_episodes".to_string(),
+            serde_json::json!(a.dagger_episodes),
+        ),
+        ("dagger_beta".to_string(), serde_json::json!(a.dagger_beta)),
+    ]);
+    Ok(serde_json::Value::Object(key))
+}
+
+/// What one collection's samples and tokens depend on besides the code: its
+/// options, the config's frame shapes and the frozen tower (the shared part of
+/// the `--data-cache` and `--extra-cache` keys).
+fn collection_key(
+    cfg: &TrackVlaConfig,
+    copts: &CollectOptions,
+    tower: &crate::model::TrackVla,
+) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
+    let key = serde_json::json!({
         "tower": tower_hash(tower)?,
         "vision": cfg.vision, "pooling": cfg.pooling, "history_frames": cfg.history_frames,
         "tasks": copts.tasks, "episodes": copts.episodes, "seed": copts.seed,
         "max_steps": copts.max_steps, "perturb": copts.perturb, "teacher": copts.teacher,
         "vqa_frames": copts.vqa_frames, "track_stride": copts.track_stride,
-        "vqa_stride": copts.vqa_stride, "val_episodes": a.val_episodes,
-        "dagger": dagger, "dagger_episodes": a.dagger_episodes, "dagger_beta": a.dagger_beta,
-    }))
+        "vqa_stride": copts.vqa_stride,
+    });
+    match key {
+        serde_json::Value::Object(m) => Ok(m),
+        _ => anyhow::bail!("a collection key is a JSON object"),
+    }
 }
 
 /// The `--extra-episodes` (expert-driven, `--extra-tasks`, their own seed)
@@ -615,15 +642,9 @@ fn extra_aggregate(
         replay: None,
         ..copts.clone()
     };
-    let key = serde_json::json!({
-        "extra": true,
-        "tower": tower_hash(tower)?,
-        "vision": cfg.vision, "pooling": cfg.pooling, "history_frames": cfg.history_frames,
-        "tasks": eopts.tasks, "episodes": eopts.episodes, "seed": eopts.seed,
-        "max_steps": eopts.max_steps, "perturb": eopts.perturb, "teacher": eopts.teacher,
-        "vqa_frames": eopts.vqa_frames, "track_stride": eopts.track_stride,
-        "vqa_stride": eopts.vqa_stride,
-    });
+    let mut key = collection_key(cfg, &eopts, tower)?;
+    key.insert("extra".to_string(), serde_json::Value::Bool(true));
+    let key = serde_json::Value::Object(key);
     if let Some(dir) = &a.extra_cache {
         if let Some(agg) = crate::train::aggregate::load(dir, &key, tower.dtype())? {
             tracing::info!(dir = %dir.display(), "loaded the cached extra episodes");
