@@ -25,6 +25,7 @@ pub mod dump;
 pub mod engine;
 pub mod error;
 pub mod model;
+pub mod progress;
 pub mod protocol;
 pub mod server;
 pub mod session;

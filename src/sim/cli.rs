@@ -149,6 +149,7 @@ fn progress(n: u64, what: &str) -> ProgressBar {
         pb.set_style(style.progress_chars("=> "));
     }
     pb.set_message(what.to_string());
+    crate::progress::log_unattended(&pb);
     pb
 }
 

@@ -12,23 +12,12 @@ use candle_core::DType;
 
 use crate::config::TrackVlaConfig;
 use crate::model::loader::{load_for_training, LoadOptions, PRESET_TOKENIZER};
+use crate::progress::bar as progress;
 use crate::sim::episode::Task;
 use crate::sim::people::NamedColor;
 use crate::train::data::{collect, encode_frames, CollectOptions, Student, Teacher};
 use crate::train::pretrain::{cell_targets, copy_tower, pretrain_tower, PretrainOptions};
 use crate::train::{kmeans, load_anchors, set_anchors, validate, vocab, FrameBank, TrainOptions};
-
-/// A progress bar over `n` items of a `stage`.
-pub(crate) fn progress(n: usize, stage: &str, unit: &str) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(n as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(&format!(
-            "{stage} [{{bar:40}}] {{pos}}/{{len}} {unit} {{msg}} {{elapsed}} eta {{eta}}"
-        ))
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
-    bar
-}
 
 /// Flags of `trackvla train`.
 #[derive(clap::Args, Debug, Clone)]
@@ -147,6 +136,22 @@ pub struct TrainArgs {
     /// its hardest) this many times as often (1: no change).
     #[arg(long, default_value_t = 1)]
     pub not_nearest_repeat: usize,
+    /// Draw the tracking samples whose teacher plan's forward extent lies in
+    /// its tails (at most the `--far-tail` quantile: backing off from a near
+    /// target; at least the 1 − `--far-tail` one: striding after a far one)
+    /// this many times as often, on top of `--not-nearest-repeat` (1: no
+    /// change): the plans a condition without the target's distance
+    /// compresses towards the mean.
+    #[arg(long, default_value_t = 1)]
+    pub far_repeat: usize,
+    /// With `--far-repeat`: the share of samples in each tail (0 < q < 0.5).
+    #[arg(long, default_value_t = 0.2)]
+    pub far_tail: f64,
+    /// With `--target-probe`: the weight of the target's ln depth against
+    /// its bearing in the read-out's loss (1: alike; the depth varies about
+    /// a third as much, so its share is small at 1).
+    #[arg(long, default_value_t = 1.0)]
+    pub target_depth_weight: f64,
     /// Start the projector, LLM and action head from this checkpoint folder
     /// (tensors of the same name and shape; the anchors are fitted anew) and
     /// keep its tokenizer.
@@ -973,6 +978,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         seed: sample_seed,
         plan_probe: a.plan_probe,
         target_probe: a.target_probe,
+        target_depth_weight: a.target_depth_weight,
         stop_after: a.stop_after,
         ..Default::default()
     };
@@ -1046,15 +1052,27 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         "tracking samples with two or more people in view (--choice-repeat)"
     );
     let (mut drawn, mut targets) = (drawn, Vec::new());
-    let mut not_nearest = 0usize;
+    let tails = match a.far_repeat > 1 {
+        true => Some(
+            crate::train::plan_extent_tails(&data.track, a.far_tail).ok_or_else(|| {
+                anyhow::anyhow!("--far-tail must lie in (0, 0.5) and the aggregate hold plans")
+            })?,
+        ),
+        false => None,
+    };
+    let (mut not_nearest, mut far) = (0usize, 0usize);
     for t in std::mem::take(&mut drawn) {
         let (l, c) = crate::train::target::sample_label(&t, &data.labels);
         let other = crate::train::target::not_nearest(l, c);
         not_nearest += usize::from(other);
-        let n = if other {
-            a.not_nearest_repeat.max(1)
-        } else {
-            1
+        let tail = tails.is_some_and(|b| crate::train::in_extent_tails(&t, b));
+        far += usize::from(tail);
+        let n = match other {
+            true => a.not_nearest_repeat.max(1),
+            false => 1,
+        } * match tail {
+            true => a.far_repeat,
+            false => 1,
         };
         for _ in 0..n {
             drawn.push(t.clone());
@@ -1067,6 +1085,15 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         drawn_from = drawn.len(),
         "tracking samples whose target is not the nearest of two or more people (--not-nearest-repeat)"
     );
+    if let Some((lo, hi)) = tails {
+        tracing::info!(
+            far,
+            lo,
+            hi,
+            repeat = a.far_repeat,
+            "tracking samples whose plan's forward extent is in its tails (--far-repeat)"
+        );
+    }
     if a.target_probe > 0.0 {
         let count = |f: fn(&crate::train::target::TargetLabel) -> bool| {
             targets.iter().filter(|t| f(t)).count()
@@ -1181,12 +1208,13 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
                 .collect();
             let r = crate::train::target::readout_check(&model, (&bank, fit), (held_bank, held))?;
             eprintln!(
-                "target read-out (fit {} / held-out {}): bearing R² {:.3}, MAE {:.3} (constant {:.3}); crowded ({}) MAE {:.3} (constant {:.3}); target not the nearest ({}): {:.3} from it, {:.3} from the nearest (the tower's reading, {}: {:.3} / {:.3}); seen acc {:.3} (majority {:.3}); ln depth R² {:.3}, MAE {:.3} (constant {:.3})",
+                "target read-out (fit {} / held-out {}): bearing R² {:.3}, MAE {:.3} (constant {:.3}); crowded ({}) MAE {:.3} (constant {:.3}); target not the nearest ({}): {:.3} from it, {:.3} from the nearest (the tower's reading, {}: {:.3} / {:.3}); seen acc {:.3} (majority {:.3}); ln depth R² {:.3}, MAE {:.3} (constant {:.3}; the tower's reading, {}: R² {:.3}, MAE {:.3}, constant {:.3})",
                 r.fit_samples, r.held_out_samples, r.bearing_r2, r.bearing_mae, r.const_bearing_mae,
                 r.crowded_samples, r.crowded_bearing_mae, r.crowded_const_bearing_mae,
                 r.not_nearest_samples, r.not_nearest_to_target_mae, r.not_nearest_to_nearest_mae,
                 r.tower_samples, r.tower_to_target_mae, r.tower_to_nearest_mae, r.seen_acc, r.majority_seen_acc,
-                r.depth_r2, r.depth_mae, r.const_depth_mae
+                r.depth_r2, r.depth_mae, r.const_depth_mae, r.tower_depth_samples, r.tower_depth_r2,
+                r.tower_depth_mae, r.tower_const_depth_mae
             );
             Some(r)
         }
@@ -1211,6 +1239,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         "vqa_samples": data.vqa.len(), "steps_run": rows.len(), "options": topts,
         "choice_repeat": a.choice_repeat, "crowded_track_samples": crowded,
         "not_nearest_repeat": a.not_nearest_repeat, "not_nearest_track_samples": not_nearest,
+        "far_repeat": a.far_repeat, "far_tail": a.far_tail, "far_tails": tails, "far_track_samples": far,
         "minutes_total": t_start.elapsed().as_secs_f64() / 60.0,
     });
     std::fs::write(

@@ -208,11 +208,14 @@ pub fn encode_frames(
     batch: usize,
 ) -> Result<FrameBank> {
     let mut bank = FrameBank::default();
+    let bar = crate::progress::bar(crops.len(), "encode", "frames");
     for chunk in crops.chunks(batch.max(1)) {
         let refs: Vec<&image::RgbImage> = chunk.iter().collect();
         let px = crate::train::pretrain::crops_to_pixels(&refs, model)?;
         bank.push_encoded(&model.encode_pixels(px)?)?;
+        bar.inc(chunk.len() as u64);
     }
+    bar.finish_and_clear();
     Ok(bank)
 }
 

@@ -105,6 +105,39 @@ pub fn repeat_choice_samples(
     (out, crowded)
 }
 
+/// The forward extent of a sample's plan: its last waypoint's x (metres
+/// ahead of the robot; negative when the teacher backs off).
+pub fn plan_extent(item: &TrackItem) -> Option<f32> {
+    item.waypoints.last().map(|w| w[0])
+}
+
+/// The bounds of the plan extent's tails over `track`: a sample is in a
+/// tail when its extent is at most the `tail`-quantile or at least the
+/// (1 − `tail`)-quantile. These are the plans (backing off from a near
+/// target, striding after a far one) that a condition without the target's
+/// distance compresses towards the mean (docs/TRAINING.md, session 19).
+/// `None` for an empty `track` or a `tail` outside (0, 0.5).
+pub fn plan_extent_tails(track: &[TrackItem], tail: f64) -> Option<(f32, f32)> {
+    if !(tail > 0.0 && tail < 0.5) {
+        return None;
+    }
+    let mut x: Vec<f32> = track.iter().filter_map(plan_extent).collect();
+    if x.is_empty() {
+        return None;
+    }
+    x.sort_by(f32::total_cmp);
+    let last = (x.len() - 1) as f64;
+    let lo = x[(tail * last).floor() as usize];
+    let hi = x[((1.0 - tail) * last).ceil() as usize];
+    Some((lo, hi))
+}
+
+/// Whether `item`'s plan extent lies in the tails `(lo, hi)` of
+/// [`plan_extent_tails`].
+pub fn in_extent_tails(item: &TrackItem, (lo, hi): (f32, f32)) -> bool {
+    plan_extent(item).is_some_and(|x| x <= lo || x >= hi)
+}
+
 /// One recognition sample: frames, a question and its answer.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct VqaItem {
@@ -139,6 +172,9 @@ pub struct TrainOptions {
     /// whether the instruction's person is in view, its bearing and depth);
     /// 0: none.
     pub target_probe: f64,
+    /// Weight of the target's ln depth within the target read-out's loss
+    /// (1: bearing and depth alike).
+    pub target_depth_weight: f64,
     /// Stop after this many steps while the schedule still spans `steps`
     /// (replays a run that a time budget stopped early); `None` runs them all.
     pub stop_after: Option<usize>,
@@ -160,6 +196,7 @@ impl Default for TrainOptions {
             seed: 0,
             plan_probe: 0.0,
             target_probe: 0.0,
+            target_depth_weight: 1.0,
             stop_after: None,
         }
     }
@@ -602,10 +639,10 @@ pub fn train_targeted(
     };
     vars.extend(probe.iter().flat_map(PlanProbe::vars));
     let tprobe = match opts.target_probe > 0.0 {
-        true => Some(target::TargetProbe::new(
-            model.config.llm.hidden_size,
-            model.device(),
-        )?),
+        true => Some(
+            target::TargetProbe::new(model.config.llm.hidden_size, model.device())?
+                .with_depth_weight(opts.target_depth_weight),
+        ),
         false => None,
     };
     vars.extend(tprobe.iter().flat_map(target::TargetProbe::vars));
@@ -1192,6 +1229,31 @@ mod choice_tests {
         assert_eq!(names, vec![0, 1, 2, 2, 2, 7]);
         let (same, counted) = repeat_choice_samples(&track, &l, 1);
         assert_eq!((same.len(), counted), (4, 1));
+    }
+
+    #[test]
+    fn plan_extent_tails_are_the_outer_quantiles() {
+        // Extents 0, 1, …, 99 m in a shuffled order, one sample without waypoints.
+        let item = |x: f32| TrackItem {
+            history: vec![],
+            current: 0,
+            instruction: String::new(),
+            waypoints: vec![[0.0, 0.0, 0.0], [x, 0.5, 0.1]],
+        };
+        let mut track: Vec<TrackItem> = (0..100).map(|i| item(((i * 37) % 100) as f32)).collect();
+        track.push(TrackItem {
+            waypoints: vec![],
+            ..item(0.0)
+        });
+        let tails = plan_extent_tails(&track, 0.2);
+        assert_eq!(tails, Some((19.0, 80.0)));
+        let Some(t) = tails else { return };
+        let n = track.iter().filter(|i| in_extent_tails(i, t)).count();
+        assert_eq!(n, 40);
+        assert!(!in_extent_tails(&item(50.0), t));
+        assert!(in_extent_tails(&item(-1.0), t));
+        assert_eq!(plan_extent_tails(&track, 0.5), None);
+        assert_eq!(plan_extent_tails(&[], 0.2), None);
     }
 }
 

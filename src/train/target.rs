@@ -105,21 +105,36 @@ pub struct TargetLoss {
 
 /// The read-out: `(B, D)` condition → (seen logit, bearing, ln depth − 1),
 /// the same zero-initialised linear map as the plan read-out.
-pub struct TargetProbe(super::PlanProbe);
+pub struct TargetProbe {
+    map: super::PlanProbe,
+    /// Weight of the ln depth's squared error against the bearing's.
+    depth_weight: f64,
+}
 
 impl TargetProbe {
     /// A zero read-out from a condition of width `d`.
     pub fn new(d: usize, dev: &candle_core::Device) -> Result<Self> {
-        Ok(Self(super::PlanProbe::new(d, 3, dev)?))
+        Ok(Self {
+            map: super::PlanProbe::new(d, 3, dev)?,
+            depth_weight: 1.0,
+        })
+    }
+
+    /// Weighs the ln depth's squared error by `w` (the bearing's by 1): the
+    /// depth varies about a third as much as the bearing, so at 1 its share
+    /// of the loss is small.
+    pub fn with_depth_weight(mut self, w: f64) -> Self {
+        self.depth_weight = w;
+        self
     }
 
     pub fn vars(&self) -> Vec<Var> {
-        self.0.vars()
+        self.map.vars()
     }
 
     /// `(B, D)` conditions → `(B, 3)`.
     pub fn forward(&self, cond: &Tensor) -> Result<Tensor> {
-        self.0.forward(cond)
+        self.map.forward(cond)
     }
 
     /// The read-out's loss over the samples with a label (`None` when no
@@ -157,7 +172,8 @@ impl TargetProbe {
         let v = Tensor::from_vec(value, (n, 2), &dev)?;
         let diff = (out.narrow(1, 1, 2)? - v)?.broadcast_mul(&m)?;
         let n_seen = mask.iter().sum::<f32>();
-        let mse = (diff.sqr()?.sum_all()? / (2.0 * n_seen.max(1.0) as f64))?;
+        let w = Tensor::from_vec(vec![1f32, self.depth_weight as f32], (1, 2), &dev)?;
+        let mse = (diff.sqr()?.broadcast_mul(&w)?.sum_all()? / (2.0 * n_seen.max(1.0) as f64))?;
         let logit_v = logit.to_vec1::<f32>()?;
         let right = logit_v
             .iter()
@@ -199,7 +215,7 @@ pub struct ReadoutCheck {
     pub not_nearest_to_target_mae: f64,
     pub not_nearest_to_nearest_mae: f64,
     /// The same two distances for the frozen tower's own reading of the
-    /// instruction's shirt colour ([`tower_bearing`]; DT's samples): what
+    /// instruction's shirt colour ([`tower_reading`]; DT's samples): what
     /// the LLM could copy from its input.
     pub tower_samples: usize,
     pub tower_to_target_mae: f64,
@@ -211,6 +227,14 @@ pub struct ReadoutCheck {
     pub depth_r2: f64,
     pub depth_mae: f64,
     pub const_depth_mae: f64,
+    /// The frozen tower's own reading of the seen target's ln depth (the
+    /// named shirt colour's depth channel, [`tower_reading`], as is, no
+    /// fit) on the held-out samples that name a shirt colour: R², mean
+    /// absolute error and the constant's there. What the LLM could copy.
+    pub tower_depth_samples: usize,
+    pub tower_depth_r2: f64,
+    pub tower_depth_mae: f64,
+    pub tower_const_depth_mae: f64,
     /// Share of held-out samples (seen or unseen) whose seen / unseen a
     /// ridge read-out of ±1 gets right, and the majority class's share.
     pub seen_acc: f64,
@@ -299,16 +323,20 @@ pub fn readout_check(
     let lf: Vec<(TargetLabel, Crowd)> = kf.iter().map(|(_, l, c)| (*l, *c)).collect();
     let lh: Vec<(TargetLabel, Crowd)> = kh.iter().map(|(_, l, c)| (*l, *c)).collect();
     let mut r = score_readout(xf, &lf, xh, &lh)?;
-    // The tower's own answer where the instruction names a shirt colour.
+    // The tower's own answer where the instruction names a shirt colour:
+    // its bearing where the target is not the nearest, its depth wherever
+    // the target is seen.
     let (mut to_t, mut to_n, mut n) = (0f64, 0f64, 0usize);
+    let mut pairs = Vec::new();
     for (it, (l, c)) in items_h.iter().zip(&lh) {
-        let (TargetLabel::Seen { bearing, .. }, Some(near)) = (l, c) else {
+        let TargetLabel::Seen { bearing, ln_depth } = l else {
             continue;
         };
-        if !not_nearest(*l, *c) {
+        let Some((b, d)) = tower_reading(held_out.0, it)? else {
             continue;
-        }
-        if let Some(b) = tower_bearing(held_out.0, it)? {
+        };
+        pairs.push((f64::from(d), f64::from(*ln_depth)));
+        if let (true, Some(near)) = (not_nearest(*l, *c), c) {
             to_t += (b - bearing).abs() as f64;
             to_n += (b - near).abs() as f64;
             n += 1;
@@ -317,24 +345,54 @@ pub fn readout_check(
     r.tower_samples = n;
     r.tower_to_target_mae = to_t / n.max(1) as f64;
     r.tower_to_nearest_mae = to_n / n.max(1) as f64;
+    (
+        r.tower_depth_samples,
+        r.tower_depth_r2,
+        r.tower_depth_mae,
+        r.tower_const_depth_mae,
+    ) = reading_scores(&pairs);
     Ok(r)
 }
 
-/// The bearing the frozen tower reports, in the mean of the current
-/// frame's fine tokens, for the shirt colour the instruction names (its
-/// frame-summary channel, [`crate::train::pretrain::cell_targets`]);
+/// (n, R², mean absolute error, the constant's error) of readings against
+/// truths `(reading, truth)`, taken as they are: the constant is the truths'
+/// mean.
+fn reading_scores(pairs: &[(f64, f64)]) -> (usize, f64, f64, f64) {
+    let n = pairs.len();
+    if n == 0 {
+        return (0, 0.0, 0.0, 0.0);
+    }
+    let nf = n as f64;
+    let mean = pairs.iter().map(|p| p.1).sum::<f64>() / nf;
+    let sse = pairs.iter().map(|(x, y)| (x - y).powi(2)).sum::<f64>();
+    let sst = pairs.iter().map(|(_, y)| (y - mean).powi(2)).sum::<f64>();
+    let mae = pairs.iter().map(|(x, y)| (x - y).abs()).sum::<f64>() / nf;
+    let cmae = pairs.iter().map(|(_, y)| (y - mean).abs()).sum::<f64>() / nf;
+    let r2 = if sst > 0.0 { 1.0 - sse / sst } else { 0.0 };
+    (n, r2, mae, cmae)
+}
+
+/// The bearing and ln depth − 1 the frozen tower reports, in the mean of
+/// the current frame's fine tokens, for the shirt colour the instruction
+/// names (its frame-summary channels, [`crate::train::pretrain::cell_targets`]);
 /// `None` when the instruction names none or the tokens are narrower.
-pub fn tower_bearing(bank: &super::FrameBank, item: &super::TrackItem) -> Result<Option<f32>> {
+pub fn tower_reading(
+    bank: &super::FrameBank,
+    item: &super::TrackItem,
+) -> Result<Option<(f32, f32)>> {
     let Some((_, Some(shirt), _)) = described(&item.instruction) else {
         return Ok(None);
     };
     let ch = crate::train::pretrain::T_GLOBAL + 3 * shirt as usize + 1;
     let fine = bank.tokens(item.current)?.fine;
-    if fine.dim(1)? <= ch {
+    if fine.dim(1)? <= ch + 1 {
         return Ok(None);
     }
     let mean = fine.to_dtype(DType::F32)?.mean(0)?;
-    Ok(Some(mean.get(ch)?.to_scalar::<f32>()?))
+    Ok(Some((
+        mean.get(ch)?.to_scalar::<f32>()?,
+        mean.get(ch + 1)?.to_scalar::<f32>()?,
+    )))
 }
 
 /// [`readout_check`]'s scores for given features (a trailing 1 in each
@@ -576,6 +634,39 @@ mod tests {
             .is_none());
         Ok(())
     }
+    /// At a zero read-out the loss is ln 2 + (Σ bearing² + w Σ depth²) / 2n
+    /// over the n seen targets: the depth weight scales the depth term alone.
+    #[test]
+    fn depth_weight_scales_the_depth_term() -> Result<()> {
+        let dev = candle_core::Device::Cpu;
+        let cond = Tensor::ones((3, 4), candle_core::DType::F32, &dev)?;
+        let labels = [
+            TargetLabel::Seen {
+                bearing: 0.5,
+                ln_depth: 0.2,
+            },
+            TargetLabel::Seen {
+                bearing: -0.25,
+                ln_depth: -0.4,
+            },
+            TargetLabel::Unseen,
+        ];
+        let total = |w: f64| -> Result<f64> {
+            let probe = TargetProbe::new(4, &dev)?.with_depth_weight(w);
+            let l = probe
+                .loss(&cond, &labels)?
+                .ok_or_else(|| crate::error::Error::Invalid("no labels".into()))?;
+            Ok(f64::from(l.total.to_scalar::<f32>()?))
+        };
+        let (b2, d2) = (0.25 + 0.0625, 0.04 + 0.16);
+        for w in [1.0, 8.0] {
+            let want = 2f64.ln() + (b2 + w * d2) / 4.0;
+            let got = total(w)?;
+            assert!((got - want).abs() < 1e-5, "w {w}: {got} vs {want}");
+        }
+        Ok(())
+    }
+
     /// The scores see a linearly coded bearing and seen flag, and not noise.
     #[test]
     fn readout_scores_tell_signal_from_noise() -> Result<()> {
@@ -630,10 +721,10 @@ mod tests {
         );
         Ok(())
     }
-    /// The tower's reading is the named shirt colour's bearing channel,
+    /// The tower's reading is the named shirt colour's bearing and depth channels,
     /// averaged over the fine tokens; none without a shirt colour.
     #[test]
-    fn tower_bearing_reads_the_named_colour_slot() -> Result<()> {
+    fn tower_reading_reads_the_named_colour_slots() -> Result<()> {
         let dev = candle_core::Device::Cpu;
         let c = crate::train::pretrain::TARGET_DIMS;
         let blue = NamedColor::ALL
@@ -644,6 +735,7 @@ mod tests {
         let mut v = vec![0f32; 4 * c];
         for (cell, b) in [0.2f32, 0.4, 0.6, 0.8].iter().enumerate() {
             v[cell * c + ch] = *b;
+            v[cell * c + ch + 1] = -*b; // its depth channel
             v[cell * c + ch - 3] = 9.0; // the slot before: another colour's
         }
         let mut bank = super::super::FrameBank::default();
@@ -655,12 +747,33 @@ mod tests {
             instruction: instruction.to_string(),
             waypoints: Vec::new(),
         };
-        let b = tower_bearing(
+        let r = tower_reading(
             &bank,
             &item("Follow the man in the blue shirt and red pants"),
         )?;
-        assert!(b.is_some_and(|b| (b - 0.5).abs() < 1e-6), "{b:?}");
-        assert_eq!(tower_bearing(&bank, &item("Follow the man"))?, None);
+        assert!(
+            r.is_some_and(|(b, d)| (b - 0.5).abs() < 1e-6 && (d + 0.5).abs() < 1e-6),
+            "{r:?}"
+        );
+        assert_eq!(tower_reading(&bank, &item("Follow the man"))?, None);
         Ok(())
+    }
+
+    /// Readings taken as they are: exact ones score R² 1 and error 0, the
+    /// truths' mean scores R² 0 and the constant's error, an offset costs.
+    #[test]
+    fn reading_scores_against_the_constant() {
+        let truth = [0.1, 0.3, -0.2, 0.4];
+        let exact: Vec<(f64, f64)> = truth.iter().map(|&y| (y, y)).collect();
+        let (n, r2, mae, cmae) = reading_scores(&exact);
+        assert_eq!(n, 4);
+        assert!((r2 - 1.0).abs() < 1e-12 && mae < 1e-12, "{r2} {mae}");
+        assert!((cmae - 0.2).abs() < 1e-12, "{cmae}");
+        let mean: Vec<(f64, f64)> = truth.iter().map(|&y| (0.15, y)).collect();
+        let (_, r2, mae, _) = reading_scores(&mean);
+        assert!(r2.abs() < 1e-12 && (mae - cmae).abs() < 1e-12);
+        let off: Vec<(f64, f64)> = truth.iter().map(|&y| (y + 0.5, y)).collect();
+        assert!(reading_scores(&off).1 < -1.0);
+        assert_eq!(reading_scores(&[]).0, 0);
     }
 }

@@ -17,7 +17,8 @@ use candle_core::DType;
 use crate::config::TrackVlaConfig;
 use crate::model::loader::{load_for_training, save_checkpoint, LoadOptions};
 use crate::model::TrackVla;
-use crate::train::cli::{plot_rows, progress};
+use crate::progress::bar as progress;
+use crate::train::cli::plot_rows;
 use crate::train::data::{encode_frames, tower_frames, CollectOptions};
 use crate::train::pretrain::{
     cell_colour_acc, load_vars, mean_token_bearing_r2, pretrain_tower, FrameLabels,
