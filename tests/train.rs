@@ -149,12 +149,18 @@ fn training_learns_a_colour_conditioned_policy_and_answer() {
         track,
         vqa,
     } = setup();
+    // λ = 1, as the simulator recipe trains: at the SPEC's λ = 100 the anchor
+    // BCE swamps this tiny model, which then sits on a plateau whose end
+    // depends on the sampling seed and on how the CPU's matmul kernels round
+    // (sampling seeds 0–7 all pass at λ = 1 with 8-sample batches; at λ = 100
+    // seeds 5 and 6 of 0–6 failed with 8, seeds 0 and 1 of 0–2 with 4).
     let opts = TrainOptions {
         steps: 800,
-        batch_track: 4,
+        batch_track: 8,
         batch_vqa: 2,
         lr: 3e-3,
         warmup_steps: 10,
+        lambda: 1.0,
         ..Default::default()
     };
     let log = train::train(&model, &bank, &track, &vqa, &opts, None, |r| {

@@ -885,6 +885,22 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         &val.labels,
         cfg.vision.hidden_size,
     )?;
+    let depth_r2 = crate::train::pretrain::mean_token_r2(
+        (&bank, &data.labels),
+        (&val_bank, &val.labels),
+        crate::train::pretrain::NearestValue::LnDepth,
+    )?;
+    let depth_r2_ceiling = crate::train::pretrain::target_r2(
+        &data.labels,
+        &val.labels,
+        cfg.vision.hidden_size,
+        crate::train::pretrain::NearestValue::LnDepth,
+    )?;
+    tracing::info!(
+        depth_r2,
+        depth_r2_ceiling,
+        "nearest person's ln depth from the mean fine token (R² held-out, perfect tower)"
+    );
     for wp in [2, 9] {
         for lags in [&[][..], &[3, 10]] {
             let (e, c) = crate::train::label_ridge_final_err(
@@ -1233,6 +1249,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             "last50_loss": tail_mean(|r| r.loss), "last50_colour_acc": tail_mean(|r| r.colour_acc),
             "mean_token_bearing_r2": r2, "mean_token_bearing_r2_in_sample": r2_fit,
             "target_bearing_r2": r2_ceiling, "held_out_cell_colour_acc": colour_acc,
+            "mean_token_depth_r2": depth_r2, "target_depth_r2": depth_r2_ceiling,
         },
         "seed": a.seed, "episodes_per_task": a.episodes, "max_steps": a.max_steps,
         "perturb": a.perturb, "frames": bank.len(), "val_samples": val.track.len(), "track_samples": data.track.len(),

@@ -705,13 +705,34 @@ mod tests {
     }
 }
 
+/// Which of the nearest person's frame-summary values a read-out predicts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NearestValue {
+    /// Bearing in the crop ∈ [−1, 1]: where to steer.
+    Bearing,
+    /// ln depth: how fast to follow, and which of two look-alikes is the nearer.
+    LnDepth,
+}
+
+impl NearestValue {
+    /// Offset of the value within the nearest person's (seen, bearing, ln depth).
+    fn offset(self) -> usize {
+        match self {
+            NearestValue::Bearing => 1,
+            NearestValue::LnDepth => 2,
+        }
+    }
+}
+
 /// How well the *mean* of a frame's fine tokens tells the nearest person's
-/// bearing: ridge regression fitted on `train`, R² on `held_out` (frames
-/// where someone is seen). At the start of LLM training the condition is
-/// close to that mean, so this predicts whether tracking can start learning.
-pub fn mean_token_bearing_r2(
+/// bearing or ln depth: ridge regression fitted on `train`, R² on `held_out`
+/// (frames where someone is seen). At the start of LLM training the
+/// condition is close to that mean, so this predicts whether tracking can
+/// start learning.
+pub fn mean_token_r2(
     train: (&crate::train::FrameBank, &[FrameLabels]),
     held_out: (&crate::train::FrameBank, &[FrameLabels]),
+    what: NearestValue,
 ) -> Result<f64> {
     let means = |bank: &crate::train::FrameBank| -> Result<Vec<Vec<f32>>> {
         bank.fine
@@ -719,15 +740,30 @@ pub fn mean_token_bearing_r2(
             .map(|f| Ok(f.to_dtype(DType::F32)?.mean(0)?.to_vec1()?))
             .collect()
     };
-    bearing_r2(
+    nearest_r2(
         (&means(train.0)?, train.1),
         (&means(held_out.0)?, held_out.1),
+        what,
     )
 }
 
-/// [`mean_token_bearing_r2`] of a perfect tower: the mean of the
-/// [`cell_targets`] of width `c`. The ceiling the trained tower is judged by.
-pub fn target_bearing_r2(train: &[FrameLabels], held_out: &[FrameLabels], c: usize) -> Result<f64> {
+/// [`mean_token_r2`] for the bearing, the read-out that decides whether
+/// tracking can start.
+pub fn mean_token_bearing_r2(
+    train: (&crate::train::FrameBank, &[FrameLabels]),
+    held_out: (&crate::train::FrameBank, &[FrameLabels]),
+) -> Result<f64> {
+    mean_token_r2(train, held_out, NearestValue::Bearing)
+}
+
+/// [`mean_token_r2`] of a perfect tower: the mean of the [`cell_targets`]
+/// of width `c`. The ceiling the trained tower is judged by.
+pub fn target_r2(
+    train: &[FrameLabels],
+    held_out: &[FrameLabels],
+    c: usize,
+    what: NearestValue,
+) -> Result<f64> {
     let means = |labels: &[FrameLabels]| -> Vec<Vec<f32>> {
         labels
             .iter()
@@ -740,14 +776,21 @@ pub fn target_bearing_r2(train: &[FrameLabels], held_out: &[FrameLabels], c: usi
             })
             .collect()
     };
-    bearing_r2((&means(train), train), (&means(held_out), held_out))
+    nearest_r2((&means(train), train), (&means(held_out), held_out), what)
 }
 
-/// Ridge regression from per-frame feature vectors to the nearest person's
-/// bearing (frames where someone is seen): fitted on `train`, R² on `held_out`.
-fn bearing_r2(
+/// [`target_r2`] for the bearing.
+pub fn target_bearing_r2(train: &[FrameLabels], held_out: &[FrameLabels], c: usize) -> Result<f64> {
+    target_r2(train, held_out, c, NearestValue::Bearing)
+}
+
+/// Ridge regression from per-frame feature vectors to one of the nearest
+/// person's values (frames where someone is seen): fitted on `train`, R² on
+/// `held_out`.
+fn nearest_r2(
     train: (&[Vec<f32>], &[FrameLabels]),
     held_out: (&[Vec<f32>], &[FrameLabels]),
+    what: NearestValue,
 ) -> Result<f64> {
     let slot = NEAREST;
     let rows = |feats: &[Vec<f32>], labels: &[FrameLabels]| -> (Vec<Vec<f64>>, Vec<f64>) {
@@ -756,10 +799,13 @@ fn bearing_r2(
             if l.global.get(slot).copied().unwrap_or(0.0) < 0.5 {
                 continue;
             }
+            let Some(y) = l.global.get(slot + what.offset()) else {
+                continue;
+            };
             let mut x: Vec<f64> = m.iter().copied().map(f64::from).collect();
             x.push(1.0);
             xs.push(x);
-            ys.push(l.global[slot + 1] as f64);
+            ys.push(*y as f64);
         }
         (xs, ys)
     };
@@ -843,6 +889,8 @@ mod bearing_tests {
             let mut global = vec![0f32; GLOBAL];
             global[slot] = 1.0;
             global[slot + 1] = bearing;
+            // A ln depth the features do not carry.
+            global[slot + 2] = ((i * 29) % 23) as f32 / 23.0;
             labels.push(FrameLabels {
                 cover: vec![0.0; 4],
                 who: vec![None; 4],
@@ -862,6 +910,20 @@ mod bearing_tests {
         let (vb, vl) = frames(40, false);
         let r2 = mean_token_bearing_r2((&tb, &tl), (&vb, &vl)).unwrap();
         assert!(r2 < 0.5, "no signal: R² {r2}");
+    }
+
+    /// The depth read-out reads the depth slot: features that carry only the
+    /// bearing tell the bearing and not the depth.
+    #[test]
+    fn depth_r2_reads_the_depth_slot() {
+        let (tb, tl) = frames(80, true);
+        let (vb, vl) = frames(40, true);
+        let bearing = mean_token_r2((&tb, &tl), (&vb, &vl), NearestValue::Bearing).unwrap();
+        let depth = mean_token_r2((&tb, &tl), (&vb, &vl), NearestValue::LnDepth).unwrap();
+        assert!(
+            bearing > 0.95 && depth < 0.5,
+            "bearing {bearing}, depth {depth}"
+        );
     }
 }
 

@@ -21,8 +21,8 @@ use crate::progress::bar as progress;
 use crate::train::cli::plot_rows;
 use crate::train::data::{encode_frames, tower_frames, CollectOptions};
 use crate::train::pretrain::{
-    cell_colour_acc, load_vars, mean_token_bearing_r2, pretrain_tower, FrameLabels,
-    PretrainOptions, TOWER_PREFIX,
+    cell_colour_acc, load_vars, mean_token_bearing_r2, mean_token_r2, pretrain_tower, FrameLabels,
+    NearestValue, PretrainOptions, TOWER_PREFIX,
 };
 
 /// `trackvla pretrain-tower` options.
@@ -83,7 +83,8 @@ const FIT_FRAMES: usize = 2000;
 
 /// The tower checks of one model: held-out cell colour accuracy, the same on
 /// training frames, and the nearest person's bearing R² from the mean fine
-/// token (fitted on training frames, scored on held-out ones).
+/// token (fitted on training frames, scored on held-out ones), and its ln
+/// depth likewise.
 fn tower_checks(
     model: &TrackVla,
     fit: (&[image::RgbImage], &[FrameLabels]),
@@ -94,7 +95,13 @@ fn tower_checks(
     let colour = cell_colour_acc(&val_bank, val.1)?;
     let colour_fit = cell_colour_acc(&fit_bank, fit.1)?;
     let r2 = mean_token_bearing_r2((&fit_bank, fit.1), (&val_bank, val.1))?;
+    let depth_r2 = mean_token_r2(
+        (&fit_bank, fit.1),
+        (&val_bank, val.1),
+        NearestValue::LnDepth,
+    )?;
     Ok(serde_json::json!({
+        "mean_token_depth_r2": depth_r2,
         "held_out_cell_colour_acc": colour,
         "train_cell_colour_acc": colour_fit,
         "mean_token_bearing_r2": r2,
