@@ -289,6 +289,7 @@ fn tower_pretraining_learns_cell_colours() {
         seed: 1,
         gain_jitter: 0.0,
         stop_after: None,
+        depth_weight: 1.0,
     };
     let log = pretrain_tower(&model, &crops, &labels, &opts, None, |_| {}).unwrap();
     let mean = |rows: &[trackvla::train::pretrain::PretrainRow],
@@ -333,6 +334,7 @@ fn tower_pretraining_stop_after_replays_the_longer_run() {
             seed: 5,
             gain_jitter,
             stop_after,
+            depth_weight: 1.0,
         };
         pretrain_tower(&model, &crops, &labels, &opts, None, |_| {})
             .unwrap()

@@ -260,6 +260,23 @@ pub struct PretrainOptions {
     /// Stop after this many steps, the schedule still spanning `steps`:
     /// replays exactly a run that its time budget stopped.
     pub stop_after: Option<usize>,
+    /// Weight of the ln-depth channels' squared error (the cell's and every
+    /// frame-summary slot's) against the other label channels' 1: the depth
+    /// is a few channels of [`TARGET_DIMS`] and varies little, so at 1 the
+    /// tower learns it last.
+    pub depth_weight: f32,
+}
+
+/// Per-channel weights of the label channels' squared error in tower
+/// pre-training: `depth_weight` on the ln-depth channels of
+/// [`cell_targets`], 1 elsewhere.
+pub fn label_channel_weights(depth_weight: f32) -> Vec<f32> {
+    let mut w = vec![1f32; TARGET_DIMS];
+    w[3] = depth_weight;
+    for k in 0..GLOBAL / 3 {
+        w[T_GLOBAL + 3 * k + 2] = depth_weight;
+    }
+    w
 }
 
 /// One logged pre-training step.
@@ -436,6 +453,13 @@ pub fn pretrain_tower(
         }
         let tgt = Tensor::from_vec(tgt, (b, n, c), &dev)?;
         let sq = (&fine - &tgt)?.sqr()?;
+        let sq = if opts.depth_weight != 1.0 {
+            let mut cw = label_channel_weights(opts.depth_weight);
+            cw.resize(c, 1.0);
+            sq.broadcast_mul(&Tensor::from_vec(cw, (1, 1, c), &dev)?)?
+        } else {
+            sq
+        };
         // Label channels ×4: the mean over all of them would otherwise let the
         // frame channels' easy zeros (unseen colours) hide the person channels.
         // Person cells ×(1 + PERSON_WEIGHT) in the local channels: people cover a few
@@ -568,6 +592,43 @@ mod tests {
             depth: 2.0,
         };
         frame_labels(&ids, w, h, &cfg, 8, &[p])
+    }
+
+    /// The depth weight falls on exactly the channels that carry the depth:
+    /// those where the targets of one frame change when only the person's
+    /// distance does.
+    #[test]
+    fn depth_weight_falls_on_the_depth_channels() {
+        let near = one_person((640, 480), 200..400, 300..360, true);
+        let mut far = near.clone();
+        for p in far.who.iter_mut().flatten() {
+            p.depth = 4.0;
+        }
+        for v in far.global.chunks_mut(3) {
+            if v[0] > 0.5 {
+                v[2] = 4f32.ln();
+            }
+        }
+        let (a, b) = (
+            cell_targets(&near, TARGET_DIMS),
+            cell_targets(&far, TARGET_DIMS),
+        );
+        let mut changed = vec![false; TARGET_DIMS];
+        for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+            if x != y {
+                changed[k % TARGET_DIMS] = true;
+            }
+        }
+        let w = label_channel_weights(8.0);
+        // The person's shirt, pants and nearest slots plus the cell channel.
+        assert_eq!(changed.iter().filter(|c| **c).count(), 4);
+        for k in 0..TARGET_DIMS {
+            if changed[k] {
+                assert_eq!(w[k], 8.0, "channel {k} carries the depth");
+            }
+        }
+        assert_eq!(w.iter().filter(|v| **v == 8.0).count(), 1 + GLOBAL / 3);
+        assert!(label_channel_weights(1.0).iter().all(|v| *v == 1.0));
     }
 
     #[test]

@@ -65,6 +65,10 @@ pub struct TowerArgs {
     /// Wall-clock budget of the optimisation.
     #[arg(long, default_value_t = 30.0)]
     pub minutes: f64,
+    /// Weight of the ln-depth channels' squared error against the other
+    /// label channels' 1.
+    #[arg(long, default_value_t = 1.0)]
+    pub depth_weight: f32,
     /// Stop after this many steps, the schedule still spanning `--steps`:
     /// replays exactly a run that `--minutes` stopped.
     #[arg(long)]
@@ -166,6 +170,7 @@ pub fn pretrain_tower_main(a: TowerArgs) -> anyhow::Result<()> {
         seed: a.seed,
         gain_jitter: a.gain_jitter,
         stop_after: a.stop_after,
+        depth_weight: a.depth_weight,
     };
     let bar = progress(a.steps, "tower", "steps");
     let mut log = std::io::BufWriter::new(std::fs::File::create(a.out.join("pretrain_log.jsonl"))?);
@@ -196,7 +201,7 @@ pub fn pretrain_tower_main(a: TowerArgs) -> anyhow::Result<()> {
         "init": a.init, "scratch": a.scratch, "seed": a.seed, "episodes_per_task": a.episodes,
         "stride": a.stride, "val_episodes_per_task": a.val_episodes, "frames": crops.len(),
         "val_frames": vcrops.len(), "steps": a.steps, "steps_run": rows.len(), "batch": a.batch,
-        "lr": a.lr, "gain_jitter": a.gain_jitter, "stop_after": a.stop_after, "before": before, "after": after,
+        "lr": a.lr, "gain_jitter": a.gain_jitter, "stop_after": a.stop_after, "depth_weight": a.depth_weight, "before": before, "after": after,
         "minutes_total": t_start.elapsed().as_secs_f64() / 60.0,
     });
     std::fs::write(
