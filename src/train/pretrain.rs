@@ -283,7 +283,8 @@ pub fn label_channel_weights(depth_weight: f32) -> Vec<f32> {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PretrainRow {
     pub step: usize,
-    /// 4 × label-channel MSE + zero-channel MSE.
+    /// 4 × label-channel MSE (the depth channels weighed by
+    /// [`PretrainOptions::depth_weight`]) + zero-channel MSE.
     pub loss: f32,
     /// MSE of the coverage channel.
     pub cover: f32,
@@ -613,7 +614,7 @@ mod tests {
             cell_targets(&near, TARGET_DIMS),
             cell_targets(&far, TARGET_DIMS),
         );
-        let mut changed = vec![false; TARGET_DIMS];
+        let mut changed = [false; TARGET_DIMS];
         for (k, (x, y)) in a.iter().zip(&b).enumerate() {
             if x != y {
                 changed[k % TARGET_DIMS] = true;
