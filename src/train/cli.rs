@@ -873,30 +873,29 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             "diagnostic run: the LLM sees the renderer's perfect tokens, not the tower's"
         );
     }
-    let r2 = crate::train::pretrain::mean_token_bearing_r2(
-        (&bank, &data.labels),
-        (&val_bank, &val.labels),
-    )?;
-    let r2_fit = crate::train::pretrain::mean_token_bearing_r2(
-        (&bank, &data.labels),
-        (&bank, &data.labels),
-    )?;
-    let r2_ceiling = crate::train::pretrain::target_bearing_r2(
-        &data.labels,
-        &val.labels,
-        cfg.vision.hidden_size,
-    )?;
-    let depth_r2 = crate::train::pretrain::mean_token_r2(
-        (&bank, &data.labels),
-        (&val_bank, &val.labels),
-        crate::train::pretrain::NearestValue::LnDepth,
-    )?;
-    let depth_r2_ceiling = crate::train::pretrain::target_r2(
-        &data.labels,
-        &val.labels,
-        cfg.vision.hidden_size,
-        crate::train::pretrain::NearestValue::LnDepth,
-    )?;
+    // How much of the nearest person's bearing and ln depth the mean fine
+    // token tells (held-out; the bearing's in-sample too), and a perfect
+    // tower's.
+    let (r2, r2_fit, r2_ceiling, depth_r2, depth_r2_ceiling) = {
+        use crate::train::pretrain::{
+            mean_tokens, nearest_r2, perfect_mean_tokens, NearestValue::*,
+        };
+        let c = cfg.vision.hidden_size;
+        let (fit, held) = (mean_tokens(&bank)?, mean_tokens(&val_bank)?);
+        let (pfit, pheld) = (
+            perfect_mean_tokens(&data.labels, c),
+            perfect_mean_tokens(&val.labels, c),
+        );
+        let (f, h) = ((&fit[..], &data.labels[..]), (&held[..], &val.labels[..]));
+        let (pf, ph) = ((&pfit[..], &data.labels[..]), (&pheld[..], &val.labels[..]));
+        (
+            nearest_r2(f, h, Bearing)?,
+            nearest_r2(f, f, Bearing)?,
+            nearest_r2(pf, ph, Bearing)?,
+            nearest_r2(f, h, LnDepth)?,
+            nearest_r2(pf, ph, LnDepth)?,
+        )
+    };
     tracing::info!(
         depth_r2,
         depth_r2_ceiling,

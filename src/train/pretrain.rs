@@ -62,7 +62,7 @@ pub struct FrameLabels {
     pub cover: Vec<f32>,
     /// Per cell: the person covering most of it (≥ [`MIN_SHARE`]), if any.
     pub who: Vec<Option<PersonLabel>>,
-    /// Frame-level summary, the ground truth of [`mean_token_bearing_r2`] ([`GLOBAL`]
+    /// Frame-level summary, the ground truth of [`nearest_r2`] ([`GLOBAL`]
     /// values): for each shirt colour, each pants colour, and the nearest
     /// person: (seen, bearing in the crop ∈ [−1, 1], ln depth).
     pub global: Vec<f32>,
@@ -786,70 +786,49 @@ impl NearestValue {
     }
 }
 
-/// How well the *mean* of a frame's fine tokens tells the nearest person's
-/// bearing or ln depth: ridge regression fitted on `train`, R² on `held_out`
-/// (frames where someone is seen). At the start of LLM training the
-/// condition is close to that mean, so this predicts whether tracking can
+/// The mean of each frame's fine tokens: the features of [`nearest_r2`]. At
+/// the start of LLM training the condition is close to that mean, so how
+/// well it tells the nearest person's bearing predicts whether tracking can
 /// start learning.
-pub fn mean_token_r2(
-    train: (&crate::train::FrameBank, &[FrameLabels]),
-    held_out: (&crate::train::FrameBank, &[FrameLabels]),
-    what: NearestValue,
-) -> Result<f64> {
-    let means = |bank: &crate::train::FrameBank| -> Result<Vec<Vec<f32>>> {
-        bank.fine
-            .iter()
-            .map(|f| Ok(f.to_dtype(DType::F32)?.mean(0)?.to_vec1()?))
-            .collect()
-    };
-    nearest_r2(
-        (&means(train.0)?, train.1),
-        (&means(held_out.0)?, held_out.1),
-        what,
-    )
+pub fn mean_tokens(bank: &crate::train::FrameBank) -> Result<Vec<Vec<f32>>> {
+    bank.fine
+        .iter()
+        .map(|f| Ok(f.to_dtype(DType::F32)?.mean(0)?.to_vec1()?))
+        .collect()
 }
 
-/// [`mean_token_r2`] for the bearing, the read-out that decides whether
-/// tracking can start.
+/// [`mean_tokens`] of a perfect tower: the mean of each frame's
+/// [`cell_targets`] of width `c`. The ceiling the trained tower is judged by.
+pub fn perfect_mean_tokens(labels: &[FrameLabels], c: usize) -> Vec<Vec<f32>> {
+    labels
+        .iter()
+        .map(|l| {
+            let t = cell_targets(l, c);
+            let n = l.cover.len();
+            (0..c)
+                .map(|k| (0..n).map(|j| t[j * c + k]).sum::<f32>() / n.max(1) as f32)
+                .collect()
+        })
+        .collect()
+}
+
+/// [`nearest_r2`] of the nearest person's bearing from the [`mean_tokens`]
+/// of `train`'s and `held_out`'s banks.
 pub fn mean_token_bearing_r2(
     train: (&crate::train::FrameBank, &[FrameLabels]),
     held_out: (&crate::train::FrameBank, &[FrameLabels]),
 ) -> Result<f64> {
-    mean_token_r2(train, held_out, NearestValue::Bearing)
-}
-
-/// [`mean_token_r2`] of a perfect tower: the mean of the [`cell_targets`]
-/// of width `c`. The ceiling the trained tower is judged by.
-pub fn target_r2(
-    train: &[FrameLabels],
-    held_out: &[FrameLabels],
-    c: usize,
-    what: NearestValue,
-) -> Result<f64> {
-    let means = |labels: &[FrameLabels]| -> Vec<Vec<f32>> {
-        labels
-            .iter()
-            .map(|l| {
-                let t = cell_targets(l, c);
-                let n = l.cover.len();
-                (0..c)
-                    .map(|k| (0..n).map(|j| t[j * c + k]).sum::<f32>() / n.max(1) as f32)
-                    .collect()
-            })
-            .collect()
-    };
-    nearest_r2((&means(train), train), (&means(held_out), held_out), what)
-}
-
-/// [`target_r2`] for the bearing.
-pub fn target_bearing_r2(train: &[FrameLabels], held_out: &[FrameLabels], c: usize) -> Result<f64> {
-    target_r2(train, held_out, c, NearestValue::Bearing)
+    nearest_r2(
+        (&mean_tokens(train.0)?, train.1),
+        (&mean_tokens(held_out.0)?, held_out.1),
+        NearestValue::Bearing,
+    )
 }
 
 /// Ridge regression from per-frame feature vectors to one of the nearest
 /// person's values (frames where someone is seen): fitted on `train`, R² on
 /// `held_out`.
-fn nearest_r2(
+pub fn nearest_r2(
     train: (&[Vec<f32>], &[FrameLabels]),
     held_out: (&[Vec<f32>], &[FrameLabels]),
     what: NearestValue,
@@ -980,8 +959,9 @@ mod bearing_tests {
     fn depth_r2_reads_the_depth_slot() {
         let (tb, tl) = frames(80, true);
         let (vb, vl) = frames(40, true);
-        let bearing = mean_token_r2((&tb, &tl), (&vb, &vl), NearestValue::Bearing).unwrap();
-        let depth = mean_token_r2((&tb, &tl), (&vb, &vl), NearestValue::LnDepth).unwrap();
+        let (ft, fv) = (mean_tokens(&tb).unwrap(), mean_tokens(&vb).unwrap());
+        let bearing = nearest_r2((&ft, &tl), (&fv, &vl), NearestValue::Bearing).unwrap();
+        let depth = nearest_r2((&ft, &tl), (&fv, &vl), NearestValue::LnDepth).unwrap();
         assert!(
             bearing > 0.95 && depth < 0.5,
             "bearing {bearing}, depth {depth}"

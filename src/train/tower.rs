@@ -21,8 +21,8 @@ use crate::progress::bar as progress;
 use crate::train::cli::plot_rows;
 use crate::train::data::{encode_frames, tower_frames, CollectOptions};
 use crate::train::pretrain::{
-    cell_colour_acc, load_vars, mean_token_bearing_r2, mean_token_r2, pretrain_tower, FrameLabels,
-    NearestValue, PretrainOptions, TOWER_PREFIX,
+    cell_colour_acc, load_vars, mean_tokens, nearest_r2, pretrain_tower, FrameLabels, NearestValue,
+    PretrainOptions, TOWER_PREFIX,
 };
 
 /// `trackvla pretrain-tower` options.
@@ -98,12 +98,9 @@ fn tower_checks(
     let val_bank = encode_frames(model, val.0, 32)?;
     let colour = cell_colour_acc(&val_bank, val.1)?;
     let colour_fit = cell_colour_acc(&fit_bank, fit.1)?;
-    let r2 = mean_token_bearing_r2((&fit_bank, fit.1), (&val_bank, val.1))?;
-    let depth_r2 = mean_token_r2(
-        (&fit_bank, fit.1),
-        (&val_bank, val.1),
-        NearestValue::LnDepth,
-    )?;
+    let (tf, tv) = (mean_tokens(&fit_bank)?, mean_tokens(&val_bank)?);
+    let r2 = nearest_r2((&tf, fit.1), (&tv, val.1), NearestValue::Bearing)?;
+    let depth_r2 = nearest_r2((&tf, fit.1), (&tv, val.1), NearestValue::LnDepth)?;
     Ok(serde_json::json!({
         "mean_token_depth_r2": depth_r2,
         "held_out_cell_colour_acc": colour,
