@@ -347,6 +347,8 @@ pub fn load_dir(dir: &Path, opts: &LoadOptions) -> Result<TrackVla> {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
         bar.set_message(format!("{:.1} GB", bytes as f64 / 1e9));
+        // A server started by systemd or nohup has no terminal: log the load.
+        crate::progress::log_unattended(&bar);
         weights.set_progress(bar);
     }
     let tok = tokenizer::load_tokenizer(dir)?;
