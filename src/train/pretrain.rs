@@ -405,6 +405,14 @@ pub fn pretrain_tower(
     let t0 = std::time::Instant::now();
     let warm = (opts.steps / 20).max(5);
     let mut log = Vec::new();
+    // The depth weight's (1, 1, C) factor on the squared error, built once.
+    let channel_weights = if opts.depth_weight != 1.0 {
+        let mut cw = label_channel_weights(opts.depth_weight);
+        cw.resize(c, 1.0);
+        Some(Tensor::from_vec(cw, (1, 1, c), &dev)?)
+    } else {
+        None
+    };
     for step in 0..opts.steps.min(opts.stop_after.unwrap_or(usize::MAX)) {
         if deadline.is_some_and(|d| std::time::Instant::now() >= d) {
             tracing::warn!(step, "pre-training time budget reached; stopping early");
@@ -454,12 +462,9 @@ pub fn pretrain_tower(
         }
         let tgt = Tensor::from_vec(tgt, (b, n, c), &dev)?;
         let sq = (&fine - &tgt)?.sqr()?;
-        let sq = if opts.depth_weight != 1.0 {
-            let mut cw = label_channel_weights(opts.depth_weight);
-            cw.resize(c, 1.0);
-            sq.broadcast_mul(&Tensor::from_vec(cw, (1, 1, c), &dev)?)?
-        } else {
-            sq
+        let sq = match &channel_weights {
+            Some(cw) => sq.broadcast_mul(cw)?,
+            None => sq,
         };
         // Label channels ×4: the mean over all of them would otherwise let the
         // frame channels' easy zeros (unseen colours) hide the person channels.
