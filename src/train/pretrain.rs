@@ -817,19 +817,6 @@ pub fn perfect_mean_tokens(labels: &[FrameLabels], c: usize) -> Vec<Vec<f32>> {
         .collect()
 }
 
-/// [`nearest_r2`] of the nearest person's bearing from the [`mean_tokens`]
-/// of `train`'s and `held_out`'s banks.
-pub fn mean_token_bearing_r2(
-    train: (&crate::train::FrameBank, &[FrameLabels]),
-    held_out: (&crate::train::FrameBank, &[FrameLabels]),
-) -> Result<f64> {
-    nearest_r2(
-        (&mean_tokens(train.0)?, train.1),
-        (&mean_tokens(held_out.0)?, held_out.1),
-        NearestValue::Bearing,
-    )
-}
-
 /// Ridge regression from per-frame feature vectors to one of the nearest
 /// person's values (frames where someone is seen): fitted on `train`, R² on
 /// `held_out`.
@@ -946,15 +933,20 @@ mod bearing_tests {
         (bank, labels)
     }
 
+    /// The bearing's R² from the mean fine token of `n_fit` and `n_held`
+    /// frames (with or without the signal in their tokens).
+    fn bearing_r2(n_fit: usize, n_held: usize, signal: bool) -> f64 {
+        let (tb, tl) = frames(n_fit, signal);
+        let (vb, vl) = frames(n_held, signal);
+        let (ft, fv) = (mean_tokens(&tb).unwrap(), mean_tokens(&vb).unwrap());
+        nearest_r2((&ft, &tl), (&fv, &vl), NearestValue::Bearing).unwrap()
+    }
+
     #[test]
     fn bearing_r2_sees_a_linear_signal_and_no_signal() {
-        let (tb, tl) = frames(80, true);
-        let (vb, vl) = frames(40, true);
-        let r2 = mean_token_bearing_r2((&tb, &tl), (&vb, &vl)).unwrap();
+        let r2 = bearing_r2(80, 40, true);
         assert!(r2 > 0.95, "linear signal: R² {r2}");
-        let (tb, tl) = frames(80, false);
-        let (vb, vl) = frames(40, false);
-        let r2 = mean_token_bearing_r2((&tb, &tl), (&vb, &vl)).unwrap();
+        let r2 = bearing_r2(80, 40, false);
         assert!(r2 < 0.5, "no signal: R² {r2}");
     }
 
