@@ -350,3 +350,61 @@ fn tower_pretraining_stop_after_replays_the_longer_run() {
     let plain = run(0.0, Some(4));
     assert_ne!(plain, short, "the brightness gain changed nothing");
 }
+
+/// `depth_weight` weighs the ln-depth channels' squared error in the loss
+/// pre-training minimises: on one frame, the first step's loss at weight w
+/// exceeds the loss at 1 by 4 (w − 1) × those channels' share of the label
+/// mean, computed here from the tower's own tokens and the cell targets.
+#[test]
+fn tower_pretraining_weighs_the_depth_channels_in_its_loss() {
+    use trackvla::train::pretrain::{
+        cell_targets, crops_to_pixels, label_channel_weights, pretrain_tower, PretrainOptions,
+        PERSON_WEIGHT, TARGET_DIMS, T_GLOBAL,
+    };
+    let first_loss = |depth_weight: f32| {
+        let (model, crops, labels) = tower_setup();
+        let opts = PretrainOptions {
+            steps: 1,
+            batch: 2,
+            lr: 1e-3,
+            seed: 4,
+            gain_jitter: 0.0,
+            stop_after: None,
+            depth_weight,
+        };
+        let log = pretrain_tower(&model, &crops[..1], &labels[..1], &opts, None, |_| {}).unwrap();
+        log[0].loss as f64
+    };
+    // The depth channels' squared error on the one frame, person cells
+    // weighed in the local channels as the loss weighs them.
+    let (model, crops, labels) = tower_setup();
+    let px = crops_to_pixels(&[&crops[0]], &model).unwrap();
+    let fine = model.encode_pixels(px).unwrap().fine.squeeze(0).unwrap();
+    let fine = fine.to_vec2::<f32>().unwrap();
+    let c = fine[0].len();
+    let tgt = cell_targets(&labels[0], c);
+    let w = 5f32;
+    let extra = label_channel_weights(w);
+    let mut depth_sq = 0f64;
+    for (j, row) in fine.iter().enumerate() {
+        let person = if labels[0].cover[j] > 0.0 {
+            1.0 + PERSON_WEIGHT
+        } else {
+            1.0
+        };
+        for k in 0..TARGET_DIMS {
+            if extra[k] != 1.0 {
+                let e = (row[k] - tgt[j * c + k]) as f64;
+                let pw = if k < T_GLOBAL { person } else { 1.0 } as f64;
+                depth_sq += pw * e * e;
+            }
+        }
+    }
+    let want = 4.0 * (w as f64 - 1.0) * depth_sq / (fine.len() * TARGET_DIMS) as f64;
+    let got = first_loss(w) - first_loss(1.0);
+    assert!(want > 1e-4, "the depth channels' error is {want}");
+    assert!(
+        (got - want).abs() < 1e-3 * want.max(1e-3) + 1e-5,
+        "loss rose by {got}, want {want}"
+    );
+}
