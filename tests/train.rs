@@ -287,9 +287,7 @@ fn tower_pretraining_learns_cell_colours() {
         batch: 8,
         lr: 3e-3,
         seed: 1,
-        gain_jitter: 0.0,
-        stop_after: None,
-        depth_weight: 1.0,
+        ..Default::default()
     };
     let log = pretrain_tower(&model, &crops, &labels, &opts, None, |_| {}).unwrap();
     let mean = |rows: &[trackvla::train::pretrain::PretrainRow],
@@ -334,7 +332,7 @@ fn tower_pretraining_stop_after_replays_the_longer_run() {
             seed: 5,
             gain_jitter,
             stop_after,
-            depth_weight: 1.0,
+            ..Default::default()
         };
         pretrain_tower(&model, &crops, &labels, &opts, None, |_| {})
             .unwrap()
@@ -368,9 +366,8 @@ fn tower_pretraining_weighs_the_depth_channels_in_its_loss() {
             batch: 2,
             lr: 1e-3,
             seed: 4,
-            gain_jitter: 0.0,
-            stop_after: None,
             depth_weight,
+            ..Default::default()
         };
         let log = pretrain_tower(&model, &crops[..1], &labels[..1], &opts, None, |_| {}).unwrap();
         log[0].loss as f64

@@ -758,9 +758,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
             batch: a.pretrain_batch,
             lr: a.pretrain_lr,
             seed: a.seed,
-            gain_jitter: 0.0,
-            stop_after: None,
-            depth_weight: 1.0,
+            ..Default::default()
         };
         let pre_deadline = Instant::now() + Duration::from_secs_f64(a.pretrain_minutes * 60.0);
         let mut pre_log =

@@ -267,6 +267,22 @@ pub struct PretrainOptions {
     pub depth_weight: f32,
 }
 
+impl Default for PretrainOptions {
+    /// `trackvla pretrain-tower`'s defaults, without the brightness
+    /// augmentation and the depth weighed as any channel.
+    fn default() -> Self {
+        PretrainOptions {
+            steps: 2000,
+            batch: 8,
+            lr: 1e-3,
+            seed: 0,
+            gain_jitter: 0.0,
+            stop_after: None,
+            depth_weight: 1.0,
+        }
+    }
+}
+
 /// Per-channel weights of the label channels' squared error in tower
 /// pre-training: `depth_weight` on the ln-depth channels of
 /// [`cell_targets`], 1 elsewhere.
