@@ -7,7 +7,9 @@
 //! the target in view and not, and the score rank of that nearest anchor.
 //! An optional last argument `in` / `out` lets the teacher drive the steps where
 //! the target is in / out of view (the student's plans still scored): how much of
-//! the gap to the teacher's success rate each kind of state holds.
+//! the gap to the teacher's success rate each kind of state holds. Two more,
+//! `TAU PRIOR_EPISODES`, drive with the logit-adjusted choice (score − τ·ln π,
+//! π each anchor's mean probability over PRIOR_EPISODES other episodes).
 //! `collect MODEL OUT TASK EPISODES SEED`: the same drive, storing the LLM's last
 //! hidden state and the teacher's plan per step (DAgger's labels).
 //! `fit MODEL OUT_DIR STEPS LR DATA...`: trains the action head alone on those
@@ -59,6 +61,9 @@ fn load(dir: &Path) -> anyhow::Result<TrackVla> {
 struct Visit<'a> {
     sim: &'a Sim,
     out: &'a TrackOutput,
+    /// The plan the student drives: its best-scored anchor's, or the
+    /// prior-adjusted choice's.
+    chosen: &'a [[f32; 3]],
     teacher: &'a [[f32; 3]],
 }
 
@@ -83,6 +88,7 @@ fn drive(
     model: &TrackVla,
     (task, episodes, seed): (Task, usize, u64),
     swap: Swap,
+    adjust: Option<&[f32]>,
     mut visit: impl FnMut(usize, &Visit) -> anyhow::Result<()>,
 ) -> anyhow::Result<Score> {
     let cfg = SimConfig::default();
@@ -112,11 +118,16 @@ fn drive(
                 history.remove(0);
             }
             let t = teacher.act(&sim);
+            let chosen = match adjust {
+                None => out.best.clone(),
+                Some(adj) => adjusted_choice(&out, adj)?,
+            };
             visit(
                 i,
                 &Visit {
                     sim: &sim,
                     out: &out,
+                    chosen: &chosen,
                     teacher: &t,
                 },
             )?;
@@ -125,7 +136,7 @@ fn drive(
                 Swap::In => sim.faces(0),
                 Swap::Out => !sim.faces(0),
             };
-            let plan = if teacher_drives { &t } else { &out.best };
+            let plan = if teacher_drives { &t } else { &chosen };
             if judge.push(sim.apply(plan)).is_some() {
                 break;
             }
@@ -136,6 +147,51 @@ fn drive(
         eprintln!("episode {i}: {} steps, success {}", m.steps, m.success);
     }
     Ok(score)
+}
+
+/// The denoised anchor with the highest score less its adjustment (τ · ln π,
+/// π the classifier's mean probability per anchor): logit adjustment, which
+/// trades the label prior's pull towards frequent anchors for balanced error.
+fn adjusted_choice(out: &TrackOutput, adj: &[f32]) -> anyhow::Result<Vec<[f32; 3]>> {
+    let scores = out.scores.to_vec1::<f32>()?;
+    let j = scores
+        .iter()
+        .zip(adj)
+        .map(|(s, a)| s - a)
+        .enumerate()
+        .fold(
+            (0, f32::NEG_INFINITY),
+            |b, (j, x)| if x > b.1 { (j, x) } else { b },
+        )
+        .0;
+    let traj = out.trajectories.get(j)?.to_vec2::<f32>()?;
+    Ok(traj.iter().map(|w| [w[0], w[1], w[2]]).collect())
+}
+
+/// Per-anchor adjustment τ · ln(mean sigmoid score) over `episodes` episodes of
+/// `task` from `seed`, driven by the model's own best plans.
+fn anchor_prior(
+    model: &TrackVla,
+    (task, episodes, seed): (Task, usize, u64),
+    tau: f32,
+) -> anyhow::Result<Vec<f32>> {
+    let mut sum: Vec<f64> = Vec::new();
+    let mut n = 0f64;
+    drive(model, (task, episodes, seed), Swap::Never, None, |_, v| {
+        let scores = v.out.scores.to_vec1::<f32>()?;
+        sum.resize(scores.len(), 0.0);
+        for (s, z) in sum.iter_mut().zip(&scores) {
+            *s += 1.0 / (1.0 + (-f64::from(*z)).exp());
+        }
+        n += 1.0;
+        Ok(())
+    })?;
+    let prior: Vec<f64> = sum.iter().map(|s| s / n.max(1.0)).collect();
+    eprintln!("anchor prior (mean sigmoid, {n} steps): {prior:.3?}");
+    Ok(prior
+        .iter()
+        .map(|p| tau * (p.max(1e-6).ln() as f32))
+        .collect())
 }
 
 fn task_arg(s: &str) -> anyhow::Result<Task> {
@@ -163,6 +219,16 @@ fn compare(a: &[String]) -> anyhow::Result<()> {
         Some("out") => Swap::Out,
         Some(o) => anyhow::bail!("unknown swap {o} (never, in, out)"),
     };
+    // Optional logit adjustment: `TAU PRIOR_EPISODES` after the swap; the prior
+    // is estimated on other seeds (seed + 10,000) of the same task.
+    let adjust = match (a.get(7), a.get(8)) {
+        (Some(tau), Some(pe)) => Some(anchor_prior(
+            &model,
+            (task, pe.parse()?, seed + 10_000),
+            tau.parse()?,
+        )?),
+        _ => None,
+    };
     // Per group (target in view, not): steps, chosen gap, nearest-anchor gap.
     let mut g = [[0f64; 3]; 2];
     // Mean last waypoint (x, y, θ): student, teacher.
@@ -170,35 +236,40 @@ fn compare(a: &[String]) -> anyhow::Result<()> {
     let mut rank = [0usize; 6];
     // By robot–target distance (< 2, 2–3, 3–4, ≥ 4 m): steps, student's and teacher's last x.
     let mut by_dist = [[0f64; 3]; 4];
-    let score = drive(&model, (task, episodes, seed), swap, |_, v| {
-        let last = v.teacher.len() - 1;
-        let t = &v.teacher[last];
-        let s = &v.out.best[last];
-        let trajs = v.out.trajectories.to_vec3::<f32>()?;
-        let scores = v.out.scores.to_vec1::<f32>()?;
-        let gaps: Vec<f64> = trajs.iter().map(|tr| gap(&tr[last], t)).collect();
-        let (near, near_gap) =
-            gaps.iter().enumerate().fold(
+    let score = drive(
+        &model,
+        (task, episodes, seed),
+        swap,
+        adjust.as_deref(),
+        |_, v| {
+            let last = v.teacher.len() - 1;
+            let t = &v.teacher[last];
+            let s = &v.chosen[last];
+            let trajs = v.out.trajectories.to_vec3::<f32>()?;
+            let scores = v.out.scores.to_vec1::<f32>()?;
+            let gaps: Vec<f64> = trajs.iter().map(|tr| gap(&tr[last], t)).collect();
+            let (near, near_gap) = gaps.iter().enumerate().fold(
                 (0, f64::INFINITY),
                 |b, (j, &e)| if e < b.1 { (j, e) } else { b },
             );
-        rank[scores.iter().filter(|&&x| x > scores[near]).count().min(5)] += 1;
-        let k = usize::from(!v.sim.faces(0));
-        g[k][0] += 1.0;
-        g[k][1] += gap(s, t);
-        g[k][2] += near_gap;
-        let tp = v.sim.target().pos;
-        let d = (v.sim.robot.x - tp[0]).hypot(v.sim.robot.y - tp[1]);
-        let bin = &mut by_dist[(d.max(1.0) as usize - 1).min(3)];
-        bin[0] += 1.0;
-        bin[1] += f64::from(s[0]);
-        bin[2] += f64::from(t[0]);
-        for c in 0..3 {
-            mean[0][c] += s[c] as f64;
-            mean[1][c] += t[c] as f64;
-        }
-        Ok(())
-    })?;
+            rank[scores.iter().filter(|&&x| x > scores[near]).count().min(5)] += 1;
+            let k = usize::from(!v.sim.faces(0));
+            g[k][0] += 1.0;
+            g[k][1] += gap(s, t);
+            g[k][2] += near_gap;
+            let tp = v.sim.target().pos;
+            let d = (v.sim.robot.x - tp[0]).hypot(v.sim.robot.y - tp[1]);
+            let bin = &mut by_dist[(d.max(1.0) as usize - 1).min(3)];
+            bin[0] += 1.0;
+            bin[1] += f64::from(s[0]);
+            bin[2] += f64::from(t[0]);
+            for c in 0..3 {
+                mean[0][c] += s[c] as f64;
+                mean[1][c] += t[c] as f64;
+            }
+            Ok(())
+        },
+    )?;
     let n = g[0][0] + g[1][0];
     let all = |c: usize| (g[0][c] + g[1][c]) / n;
     println!(
@@ -243,7 +314,7 @@ fn collect(a: &[String]) -> anyhow::Result<()> {
     let (task, episodes, seed) = (task_arg(&a[4])?, a[5].parse()?, a[6].parse()?);
     let (mut conds, mut plans, mut eps, mut facing) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    let score = drive(&model, (task, episodes, seed), Swap::Never, |i, v| {
+    let score = drive(&model, (task, episodes, seed), Swap::Never, None, |i, v| {
         conds.extend(v.out.last_hidden.to_vec1::<f32>()?);
         plans.extend(v.teacher.iter().flatten().copied());
         eps.push(i as u32);
