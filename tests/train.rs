@@ -405,3 +405,66 @@ fn tower_pretraining_weighs_the_depth_channels_in_its_loss() {
         "loss rose by {got}, want {want}"
     );
 }
+
+/// Soft anchor labels (`--soft-anchors τ`): each anchor's share is
+/// ∝ exp(−(d_k − d_min)/τ) of its mean waypoint distance from the plan,
+/// computed here by hand for three anchors along the x axis.
+#[test]
+fn soft_anchor_labels_share_credit_by_distance() {
+    let anchors = vec![
+        vec![[1.2f32, 0.0, 0.0]; 2],
+        vec![[1.0, 0.0, 0.0]; 2],
+        vec![[0.5, 0.0, 0.0]; 2],
+    ];
+    let plan = [[1.0f32, 0.0, 0.0]; 2];
+    let y = train::soft_anchor_labels(&anchors, &plan, 0.1);
+    // Distances 0.2, 0, 0.5 m → weights e^-2, 1, e^-5.
+    let w = [(-2.0f64).exp(), 1.0, (-5.0f64).exp()];
+    let z: f64 = w.iter().sum();
+    for (k, (got, want)) in y.iter().zip(w.iter().map(|x| x / z)).enumerate() {
+        assert!(
+            (f64::from(*got) - want).abs() < 1e-6,
+            "anchor {k}: {got} vs {want}"
+        );
+    }
+    assert_eq!(train::nearest_anchor(&anchors, &plan), 1);
+    let sharp = train::soft_anchor_labels(&anchors, &plan, 1e-4);
+    assert!(sharp[1] > 0.999_999 && sharp[0] < 1e-6, "{sharp:?}");
+}
+
+/// The head loss uses the soft labels when asked (same draws, same MSE, another
+/// BCE) and reduces to SPEC's one-hot BCE as τ → 0.
+#[test]
+fn head_loss_takes_soft_anchor_labels() {
+    let s = setup();
+    let head = s.model.action_head().expect("a head");
+    let d = s.model.config.llm.hidden_size;
+    let cond = candle_core::Tensor::randn(0f32, 1.0, (3, d), &candle_core::Device::Cpu).unwrap();
+    let plans = [trajectory(1.0), trajectory(-1.0), trajectory(0.3)];
+    let wps: Vec<&[[f32; 3]]> = plans.iter().map(|p| p.as_slice()).collect();
+    let loss = |temp: f64| {
+        let opts = TrainOptions {
+            soft_anchor_temp: temp,
+            ..Default::default()
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (mse, bce) = train::head_loss(head, &cond, &wps, &opts, &mut rng).unwrap();
+        (
+            mse.to_scalar::<f32>().unwrap(),
+            bce.to_scalar::<f32>().unwrap(),
+        )
+    };
+    let (mse0, bce0) = loss(0.0);
+    let (mse1, bce1) = loss(0.1);
+    let (mse2, bce2) = loss(1e-6);
+    assert_eq!(mse0, mse1, "the soft labels changed the draws");
+    assert_eq!(mse0, mse2);
+    assert!(
+        (bce0 - bce1).abs() > 1e-3,
+        "soft labels ignored: BCE {bce0} vs {bce1}"
+    );
+    assert!(
+        (bce0 - bce2).abs() < 1e-4 * bce0.abs().max(1.0),
+        "τ → 0 is not one-hot: {bce0} vs {bce2}"
+    );
+}

@@ -152,6 +152,10 @@ pub struct TrainArgs {
     /// a third as much, so its share is small at 1).
     #[arg(long, default_value_t = 1.0)]
     pub target_depth_weight: f64,
+    /// Soft anchor labels for the classifier (τ in metres: anchor k's target
+    /// ∝ exp(−(d_k − d_min)/τ)); 0: one-hot on the nearest anchor (SPEC §1).
+    #[arg(long, default_value_t = 0.0)]
+    pub soft_anchors: f64,
     /// Start the projector, LLM and action head from this checkpoint folder
     /// (tensors of the same name and shape; the anchors are fitted anew) and
     /// keep its tokenizer.
@@ -994,6 +998,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         target_probe: a.target_probe,
         target_depth_weight: a.target_depth_weight,
         stop_after: a.stop_after,
+        soft_anchor_temp: a.soft_anchors,
         ..Default::default()
     };
     let log_path = a.out.join("train_log.jsonl");

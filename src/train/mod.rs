@@ -178,6 +178,11 @@ pub struct TrainOptions {
     /// Stop after this many steps while the schedule still spans `steps`
     /// (replays a run that a time budget stopped early); `None` runs them all.
     pub stop_after: Option<usize>,
+    /// Soft anchor labels: the classifier's target for anchor k is
+    /// ∝ exp(−(d_k − d_min)/τ), d_k the anchor's mean waypoint distance (m) from
+    /// the plan, instead of one-hot on the nearest; credit for anchors that go
+    /// nearly as far. τ in metres; 0: one-hot (SPEC §1).
+    pub soft_anchor_temp: f64,
 }
 
 impl Default for TrainOptions {
@@ -198,6 +203,7 @@ impl Default for TrainOptions {
             target_probe: 0.0,
             target_depth_weight: 1.0,
             stop_after: None,
+            soft_anchor_temp: 0.0,
         }
     }
 }
@@ -279,6 +285,23 @@ pub fn nearest_anchor(anchors: &[Vec<[f32; 3]>], traj: &[[f32; 3]]) -> usize {
     best.0
 }
 
+/// Soft classifier targets over the anchors (summing to 1): anchor k gets
+/// ∝ exp(−(d_k − d_min)/τ), d_k its mean waypoint distance from `traj` as
+/// [`nearest_anchor`] measures it, so the nearest gets the largest share.
+pub fn soft_anchor_labels(anchors: &[Vec<[f32; 3]>], traj: &[[f32; 3]], temp: f64) -> Vec<f32> {
+    let d: Vec<f64> = anchors
+        .iter()
+        .map(|a| {
+            f64::from(a.iter().zip(traj).map(|(p, q)| xy_dist(p, q)).sum::<f32>())
+                / traj.len().max(1) as f64
+        })
+        .collect();
+    let dmin = d.iter().copied().fold(f64::INFINITY, f64::min);
+    let w: Vec<f64> = d.iter().map(|x| (-(x - dmin) / temp).exp()).collect();
+    let z: f64 = w.iter().sum();
+    w.iter().map(|x| (x / z) as f32).collect()
+}
+
 /// log(1 + e^x) computed stably with differentiable ops.
 pub(crate) fn softplus(x: &Tensor) -> Result<Tensor> {
     let relu = x.relu()?;
@@ -343,7 +366,12 @@ pub fn head_loss(
         }
         let p = nearest_anchor(&anchors, w);
         pos.push(p as u32);
-        onehot[b * m + p] = 1.0;
+        if opts.soft_anchor_temp > 0.0 {
+            let row = soft_anchor_labels(&anchors, w, opts.soft_anchor_temp);
+            onehot[b * m..(b + 1) * m].copy_from_slice(&row);
+        } else {
+            onehot[b * m + p] = 1.0;
+        }
         let t = rng.random_range(0..opts.t_max.max(1));
         let ab = head.schedule().alpha_bar(Some(t));
         ts.push(t);
