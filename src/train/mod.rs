@@ -272,12 +272,20 @@ fn xy_dist(p: &[f32], q: &[f32; 3]) -> f32 {
     ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt()
 }
 
+/// Each anchor's mean L2 distance of the (x, y) waypoints from a trajectory, metres.
+fn anchor_distances(anchors: &[Vec<[f32; 3]>], traj: &[[f32; 3]]) -> Vec<f32> {
+    anchors
+        .iter()
+        .map(|a| {
+            a.iter().zip(traj).map(|(p, q)| xy_dist(p, q)).sum::<f32>() / traj.len().max(1) as f32
+        })
+        .collect()
+}
+
 /// Index of the anchor nearest to a trajectory: mean L2 distance of the (x, y) waypoints.
 pub fn nearest_anchor(anchors: &[Vec<[f32; 3]>], traj: &[[f32; 3]]) -> usize {
     let mut best = (0, f32::INFINITY);
-    for (i, a) in anchors.iter().enumerate() {
-        let d: f32 =
-            a.iter().zip(traj).map(|(p, q)| xy_dist(p, q)).sum::<f32>() / traj.len().max(1) as f32;
+    for (i, d) in anchor_distances(anchors, traj).into_iter().enumerate() {
         if d < best.1 {
             best = (i, d);
         }
@@ -286,18 +294,15 @@ pub fn nearest_anchor(anchors: &[Vec<[f32; 3]>], traj: &[[f32; 3]]) -> usize {
 }
 
 /// Soft classifier targets over the anchors (summing to 1): anchor k gets
-/// ∝ exp(−(d_k − d_min)/τ), d_k its mean waypoint distance from `traj` as
-/// [`nearest_anchor`] measures it, so the nearest gets the largest share.
+/// ∝ exp(−(d_k − d_min)/τ), d_k its distance from `traj` as [`nearest_anchor`]
+/// measures it, so the nearest gets the largest share.
 pub fn soft_anchor_labels(anchors: &[Vec<[f32; 3]>], traj: &[[f32; 3]], temp: f64) -> Vec<f32> {
-    let d: Vec<f64> = anchors
+    let d = anchor_distances(anchors, traj);
+    let dmin = d.iter().copied().fold(f32::INFINITY, f32::min);
+    let w: Vec<f64> = d
         .iter()
-        .map(|a| {
-            f64::from(a.iter().zip(traj).map(|(p, q)| xy_dist(p, q)).sum::<f32>())
-                / traj.len().max(1) as f64
-        })
+        .map(|&x| (-f64::from(x - dmin) / temp).exp())
         .collect();
-    let dmin = d.iter().copied().fold(f64::INFINITY, f64::min);
-    let w: Vec<f64> = d.iter().map(|x| (-(x - dmin) / temp).exp()).collect();
     let z: f64 = w.iter().sum();
     w.iter().map(|x| (x / z) as f32).collect()
 }
