@@ -153,7 +153,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 1.0)]
     pub target_depth_weight: f64,
     /// Soft anchor labels for the classifier (τ in metres: anchor k's target
-    /// ∝ exp(−(d_k − d_min)/τ)); 0: one-hot on the nearest anchor (SPEC §1).
+    /// ∝ exp(−(d_k − d_min)/τ)); 0 or less: one-hot on the nearest anchor (SPEC §1).
     #[arg(long, default_value_t = 0.0)]
     pub soft_anchors: f64,
     /// Start the projector, LLM and action head from this checkpoint folder

@@ -181,7 +181,7 @@ pub struct TrainOptions {
     /// Soft anchor labels: the classifier's target for anchor k is
     /// ∝ exp(−(d_k − d_min)/τ), d_k the anchor's mean waypoint distance (m) from
     /// the plan, instead of one-hot on the nearest; credit for anchors that go
-    /// nearly as far. τ in metres; 0: one-hot (SPEC §1).
+    /// nearly as far. τ in metres; 0 or less: one-hot (SPEC §1).
     pub soft_anchor_temp: f64,
 }
 
