@@ -1,6 +1,7 @@
 //! `trackvla train --data-cache DIR` end to end: a run that loads the cached
 //! aggregate trains the same checkpoint as the run that collected it, and it
-//! really reads the cache (a corrupt one is an error, not a silent re-collection).
+//! really reads the cache (a corrupt one is an error, not a silent re-collection);
+//! `--history-frames` trains and saves a shorter window from the same cache.
 
 use clap::Parser;
 use trackvla::train::cli::{train_main, TrainArgs};
@@ -66,6 +67,30 @@ fn a_cached_aggregate_trains_the_same_checkpoint() {
     for k in ["frames", "track_samples", "vqa_samples", "val_samples"] {
         assert_eq!(meta(&first)[k], meta(&second)[k], "{k}");
     }
+    // `--history-frames` applies after the collection: the same cache hits
+    // (not rewritten), and the model trained and saved has the short window.
+    let items = std::fs::read(cache.join("items.json")).expect("items");
+    let mut short_args = args(&root.join("short"), &cache);
+    short_args.history_frames = 2;
+    train_main(short_args).expect("short-history run");
+    assert!(
+        std::fs::read(cache.join("items.json")).expect("items") == items,
+        "--history-frames changed the cache key"
+    );
+    let config = |d: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(d.join("config.json")).expect("config"))
+            .expect("config json")
+    };
+    assert_eq!(config(&root.join("short"))["history_frames"], 2);
+    assert_eq!(config(&first)["history_frames"], 32);
+    assert!(
+        weights(&root.join("short")) != weights(&first),
+        "a 2-frame window trained the 32-frame run's weights"
+    );
+    assert_eq!(
+        meta(&root.join("short"))["vqa_samples"],
+        meta(&first)["vqa_samples"]
+    );
     // The second run read the cache: with its tokens cut short it fails.
     let tokens = cache.join("tokens.safetensors");
     let bytes = std::fs::read(&tokens).expect("tokens");

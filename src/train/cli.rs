@@ -57,6 +57,14 @@ pub struct TrainArgs {
     /// only, as the runs behind weights/tiny were trained).
     #[arg(long, default_value_t = 32)]
     pub vqa_frames: usize,
+    /// History window of the trained model (frames before the current one;
+    /// 0: the config's, 32 for the tiny preset): tracking samples and
+    /// recognition questions are fed over the last N frames, and the saved
+    /// config serves with N. Applied after the collection, so `--data-cache`
+    /// and `--extra-cache` still hit. Fewer history tokens make a step
+    /// cheaper; k2 tracks as well over 1 or 8 frames as over 32 (session 31).
+    #[arg(long, default_value_t = 0)]
+    pub history_frames: usize,
     /// Stop after this many optimiser steps, the schedule still spanning
     /// `--steps`: replays exactly a run that `--minutes` stopped early.
     #[arg(long)]
@@ -729,7 +737,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         Some((dir, key)) => crate::train::aggregate::load(dir, key, collector.dtype())?,
         None => None,
     };
-    let (mut data, val, cached_banks) = match cached {
+    let (mut data, mut val, cached_banks) = match cached {
         Some(agg) => {
             tracing::info!(dir = ?a.data_cache, "loaded the cached aggregate and its tokens");
             (agg.data, agg.val, Some((agg.bank, agg.val_bank)))
@@ -832,6 +840,13 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
     head.traj_offset = off;
     head.traj_scale = sc;
     let k = head.num_anchors;
+    if a.history_frames > 0 {
+        cfg.history_frames = a.history_frames;
+        tracing::info!(
+            frames = a.history_frames,
+            "history window of the trained model"
+        );
+    }
     let model = load_for_training(cfg.clone(), tok, &opts)?;
     copy_tower(&collector, &model)?;
     if let Some(dir) = &a.init {
@@ -865,6 +880,10 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<()> {
         data.append(e);
         bank.coarse.extend(b.coarse);
         bank.fine.extend(b.fine);
+    }
+    if a.history_frames > 0 {
+        data.window_vqa(cfg.history_frames);
+        val.window_vqa(cfg.history_frames);
     }
     if a.oracle_tokens {
         let c = cfg.vision.hidden_size;

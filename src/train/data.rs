@@ -179,6 +179,19 @@ impl Collected {
         self.drives.extend(p.drives);
     }
 
+    /// Keeps only the last `n` frames of every recognition question's window
+    /// (a model whose history window is `n` frames asks them over no more, as
+    /// a session of it would). Tracking samples keep their whole history: the
+    /// window is applied where they are fed. The identity question's two
+    /// frames stay whole for `n` ≥ 2.
+    pub fn window_vqa(&mut self, n: usize) {
+        let n = n.max(1);
+        for v in &mut self.vqa {
+            let cut = v.frames.len().saturating_sub(n);
+            v.frames.drain(..cut);
+        }
+    }
+
     /// Counts a step the student drove with `plan`, and its last waypoint's
     /// distance from the label's.
     fn score_student_step(&mut self, plan: &[[f32; 3]], label: &[[f32; 3]]) {
@@ -672,6 +685,21 @@ mod tests {
             windows += usize::from(v.frames.len() == 8);
         }
         assert!(windows > 0, "no question saw a full window");
+        // A 3-frame history window keeps each question's last 3 frames.
+        let before = data.vqa.clone();
+        let mut data = data;
+        data.window_vqa(3);
+        assert_eq!(data.vqa.len(), before.len());
+        for (s, v) in data.vqa.iter().zip(&before) {
+            let want = &v.frames[v.frames.len().saturating_sub(3)..];
+            assert_eq!(s.frames, want, "{v:?}");
+            assert_eq!((&s.question, &s.answer), (&v.question, &v.answer));
+        }
+        assert!(data.vqa.iter().any(|s| s.frames.len() == 3));
+        assert!(
+            data.vqa.iter().any(|s| s.frames.len() == 2),
+            "identity question cut"
+        );
     }
 
     /// DAgger: with β = 0 the student drives every step and the samples are
