@@ -62,7 +62,8 @@ pub struct TrainArgs {
     /// recognition questions are fed over the last N frames, and the saved
     /// config serves with N. Applied after the collection, so `--data-cache`
     /// and `--extra-cache` still hit. Fewer history tokens make a step
-    /// cheaper; k2 tracks as well over 1 or 8 frames as over 32 (session 31).
+    /// cheaper; k2's DT row over 1 or 8 frames is within noise of its row
+    /// over 32 (sessions 31–32).
     #[arg(long, default_value_t = 0)]
     pub history_frames: usize,
     /// Stop after this many optimiser steps, the schedule still spanning
