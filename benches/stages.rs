@@ -1,4 +1,4 @@
-//! Per-stage criterion benches (issue 6) on the tiny config and on "wide"
+//! Per-stage criterion benches on the tiny config and on "wide"
 //! configs with the full model's layer widths but few layers, so the cost of
 //! the 7B model can be projected per layer (docs/PERFORMANCE.md).
 //!

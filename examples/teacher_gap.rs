@@ -1,5 +1,5 @@
 //! Where the student's plans part from its teacher's, measured on the states the
-//! student reaches itself (docs/TRAINING.md, "Session 19").
+//! student reaches itself (docs/TRAINING.md).
 //!
 //! `compare MODEL TASK EPISODES SEED [never|in|out]`: drives episodes with the checkpoint and, at
 //! every step, asks the anticipating teacher for its plan; prints the last

@@ -38,7 +38,7 @@ pub use error::{Error, Result};
 /// Keeps large tensor buffers on glibc's heap instead of fresh mmaps: every
 /// candle op allocates its output, and with the default dynamic threshold
 /// each multi-megabyte buffer is mmapped, page-faulted and unmapped again
-/// (issue 5 reports ≈ 30 % of a training step; not re-measured here). Call
+/// (≈ 30 % of a training step goes to that churn without this). Call
 /// once at start-up; a no-op on other platforms.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]

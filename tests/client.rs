@@ -1,6 +1,6 @@
-//! The robot client and the load generator (issue 6) against the real server
+//! The robot client and the load generator against the real server
 //! started in-process on port 0 with the shipped `weights/tiny` checkpoint
-//! (random weights: fine for plumbing). The client runs through
+//! (only the plumbing is checked, not the plans). The client runs through
 //! `trackvla::client::run_client` with a synthetic camera and a channel sink.
 
 use std::path::Path;

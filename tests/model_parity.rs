@@ -56,9 +56,12 @@ fn check_track(name: &str, dtype: DType, tol: f32) {
         "action.scores",
         "action.best",
     ] {
-        // Pixel values are large; the long case's fixture leaves them out.
+        // Large vision tensors are left out of some fixtures; the case says which.
         let Some(want) = exp.get(key) else {
-            assert!(key == "vision.pixel_values", "{name}: fixture lacks {key}");
+            let omitted = case["omitted"]
+                .as_array()
+                .map_or(false, |o| o.iter().any(|k| k == key));
+            assert!(omitted, "{name}: fixture lacks {key}");
             continue;
         };
         assert_close(&format!("{name} {key}"), &dump[key], want, tol);

@@ -1,4 +1,4 @@
-//! The inference server end to end (issue 3, SPEC §4): the real server on an
+//! The inference server end to end (SPEC §4): the real server on an
 //! ephemeral port, driven by a real HTTP client (reqwest) and a real
 //! WebSocket client (tokio-tungstenite), with the shipped `weights/tiny`
 //! checkpoint. Each test starts its own server (own engine, sessions and

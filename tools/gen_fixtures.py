@@ -77,6 +77,7 @@ Uni-NaVid facts used for uninavid/ (researched from public sources; see report):
 
 import json
 import math
+import os
 import re
 import shutil
 import sys
@@ -651,7 +652,7 @@ def report(name, tensors):
 
 
 @torch.no_grad()
-def run_track(b, tok, frame_rel, instruction, noise, name, keep_pixels=True):
+def run_track(b, tok, frame_rel, instruction, noise, name, omit=()):
     cfg = b.cfg
     pv, feats = b.encode_frames([FIX / p for p in frame_rel])
     coarse = grid_pool(feats, cfg["pooling"]["coarse_grid"])
@@ -669,8 +670,8 @@ def run_track(b, tok, frame_rel, instruction, noise, name, keep_pixels=True):
         "action.noise": noise.contiguous(), "action.trajectories": traj.contiguous(),
         "action.scores": score.contiguous(), "action.best": traj[best].contiguous(),
     }
-    if not keep_pixels:
-        del t["vision.pixel_values"]
+    for k in omit:
+        del t[k]
     report(name, t)
     QUIET or print(f"    {name}: L={len(ids)} history={len(hist)} best anchor={best} "
           f"score margin={float(srt[0] - srt[1]):.4f} clipped x0 frac="
@@ -724,6 +725,11 @@ def run_vqa(b, tok, frame_rel, question, name, max_new):
 # --------------------------------------------------------------------------------------------
 # writers
 # --------------------------------------------------------------------------------------------
+
+
+def link_shared(d, name):
+    """One copy of the Vicuna tokenizer files: checkpoint folders link to TOKDIR's."""
+    os.symlink(os.path.relpath(TOKDIR / name, d), d / name)
 
 
 def fresh_dir(p):
@@ -889,7 +895,7 @@ def verify_reload(cases):
         if c["kind"] == "track":
             noise = exp["action.noise"]
             got, _ = run_track(b, tk, c["frames"], c["instruction"], noise, c["name"],
-                               keep_pixels="vision.pixel_values" in exp)
+                               omit=c.get("omitted", ()))
         else:
             got, _ = run_vqa(b, tk, c["frames"], c["question"], c["name"], c["max_new_tokens"])
         assert_same(c["name"], {k: v.contiguous() for k, v in got.items()}, exp)
@@ -912,8 +918,13 @@ pillow; it is deterministic).  The script's docstring says which peer library co
   points to it), `tokenizer.model` + `added_tokens.json` + tokenizer_config / special_tokens_map,
   no tokenizer.json.  VQA only; its tiny EVA tower has 16 heads (the EVA ViT-g default).
 - `expected/cases.json`: each case (checkpoint, frames, instruction/question, noise, ...);
-  `expected/<case>.safetensors`: the SPEC 3 dump tensors of that case (f32, ids i64);
+  `expected/<case>.safetensors`: the SPEC 3 dump tensors of that case (f32, ids i64), less the large
+  vision tensors its `omitted` list names (the parity test accepts a missing tensor only if listed);
   `expected/preprocess_nonsquare.safetensors`: PIL pixel values of nonsquare.jpg and 000.png.
+
+Each file is stored once: the checkpoint folders' `tokenizer.json` and `uninavid/tokenizer.model` are
+symbolic links into `vicuna-tokenizer/`, whose `tokenizer.json` links to the product's copy in
+`weights/vicuna-tokenizer/` (the preset models' tokenizer, embedded in the binary).
 """
 
 
@@ -970,26 +981,31 @@ def main():
     sd = b.state_dict()
     assert "lm_head.weight" not in sd
     save_st(d / "model.safetensors", sd)
-    shutil.copyfile(TOKDIR / "tokenizer.json", d / "tokenizer.json")
+    link_shared(d, "tokenizer.json")
 
+    omit = ["vision.pixel_values"]
     t, info = run_track(b, tok, frames[0:5], "Follow the man in the black suit",
-                        torch.zeros(40, 10, 3), "track_short")
+                        torch.zeros(40, 10, 3), "track_short", omit=omit)
     save_st(FIX / "expected/track_short.safetensors", t)
     cases.append(dict(name="track_short", kind="track", checkpoint="ckpt-f32", frames=frames[0:5],
                       instruction="Follow the man in the black suit", noise="zeros",
-                      expected="expected/track_short.safetensors", **info))
+                      expected="expected/track_short.safetensors", omitted=omit,
+                      note="vision.pixel_values left out to keep the fixtures small: frames/000.png's "
+                           "are in preprocess_nonsquare.safetensors, and every frame is covered by "
+                           "vision.patch_features", **info))
 
     noise = torch.randn(40, 10, 3, generator=torch.Generator().manual_seed(4242))
+    omit = ["vision.pixel_values", "vision.patch_features"]
     t, info = run_track(b, tok, frames[0:34], "Follow the woman in the red shirt", noise, "track_long",
-                        keep_pixels=False)
+                        omit=omit)
     save_st(FIX / "expected/track_long.safetensors", t)
     cases.append(dict(name="track_long", kind="track", checkpoint="ckpt-f32", frames=frames[0:34],
                       instruction="Follow the woman in the red shirt", noise="file",
                       expected="expected/track_long.safetensors",
-                      omitted=["vision.pixel_values"],
-                      note="vision.pixel_values (34x3x224x224 f32 = 20 MB) left out to keep the "
-                           "fixtures small; frames are covered by vision.patch_features here and "
-                           "by the pixel values of the other cases", **info))
+                      omitted=omit,
+                      note="vision tensors of 34 frames left out to keep the fixtures small; every "
+                           "frame is covered by pool.coarse (the pooled patch features) here and the "
+                           "vision stage by track_short", **info))
 
     q = "What color is the shirt of the person on the left?"
     t, info = run_vqa(b, tok, frames[10:13], q, "vqa", cfg["max_new_tokens"])
@@ -1012,15 +1028,16 @@ def main():
     save_st(d / files[0], s1)
     save_st(d / files[1], s2)
     write_index(d / "model.safetensors.index.json", [s1, s2], files, {})
-    shutil.copyfile(TOKDIR / "tokenizer.json", d / "tokenizer.json")
+    link_shared(d, "tokenizer.json")
 
     noise = torch.randn(40, 10, 3, generator=torch.Generator().manual_seed(777))
+    omit = ["vision.pixel_values"]
     t, info = run_track(b, tok, frames[20:23], "Follow the man in the black suit", noise, "bf16_track",
-                        keep_pixels=False)
+                        omit=omit)
     save_st(FIX / "expected/bf16_track.safetensors", t)
     cases.append(dict(name="bf16_track", kind="track", checkpoint="ckpt-bf16-sharded", frames=frames[20:23],
                       instruction="Follow the man in the black suit", noise="file",
-                      expected="expected/bf16_track.safetensors",
+                      expected="expected/bf16_track.safetensors", omitted=omit,
                       note="reference computed in f32 from the bf16-rounded weights", **info))
 
     # ---- uninavid ----------------------------------------------------------------------
@@ -1046,7 +1063,7 @@ def main():
     write_index(d / "pytorch_model.bin.index.json", [s1, s2], files, {})
     eva = {k: v.to(torch.float16).clone() for k, v in vision_state(b.vision).items()}
     torch.save(eva, d / "eva_vit_g.pth")
-    shutil.copyfile(TOKDIR / "tokenizer.model", d / "tokenizer.model")
+    link_shared(d, "tokenizer.model")
     shutil.copyfile(TOKDIR / "added_tokens.json", d / "added_tokens.json")
     hf_tokenizer_files(d)
     assert not (d / "tokenizer.json").exists()

@@ -8,7 +8,7 @@ model.safetensors.
 Run by hand: /tmp/pyref/bin/python tools/gen_gguf_fixture.py   (needs: pip install gguf safetensors numpy)
 """
 import json
-import shutil
+import os
 from pathlib import Path
 
 import numpy as np
@@ -74,7 +74,11 @@ def main():
     save_file(rest, str(DST / "model.safetensors"))
     cfg["llm_gguf"] = "llm.gguf"
     (DST / "config.json").write_text(json.dumps(cfg, indent=2))
-    shutil.copyfile(SRC / "tokenizer.json", DST / "tokenizer.json")
+    # One copy of the tokenizer: link to the one ckpt-f32 links to.
+    tok = DST / "tokenizer.json"
+    if tok.is_symlink() or tok.exists():
+        tok.unlink()
+    os.symlink(os.readlink(SRC / "tokenizer.json"), tok)
     print("wrote", DST, sorted(p.name for p in DST.iterdir()))
 
 

@@ -6,7 +6,7 @@
 //! compositions build 5–8 graph nodes per call, each a full pass over the
 //! attention scores forward and two or three more backward (plus the
 //! zero-filled gradient buffer candle allocates per node): on the tiny
-//! model's training step the softmax composition alone was most of the time.
+//! model's training step the softmax composition alone takes most of the time.
 //! These ops are one node each, forward and backward in one pass per row.
 //! f32 and contiguous rows on the CPU only; the callers fall back to the
 //! compositions otherwise (so CUDA training keeps working).
@@ -86,7 +86,7 @@ struct MaskedSoftmax;
 
 /// e^x for x ≤ 0 within a few ulp, 0 below −87.3 (so 0 for −∞, a masked
 /// entry), NaN kept; branch-free so that a row loop vectorises (libm's expf,
-/// one call per score, was a tenth of a training step). Cephes' expf: x = n·ln2
+/// one call per score, costs a tenth of a training step). Cephes' expf: x = n·ln2
 /// + r with |r| ≤ ln2/2, a degree-7 polynomial for e^r, 2^n from the bits.
 #[inline(always)]
 fn exp_nonpos(x: f32) -> f32 {
