@@ -9,7 +9,7 @@ Needs: torch (CPU), transformers, timm, diffusers, safetensors, tokenizers, sent
 pillow, numpy.  Deterministic: every random draw comes from its own seeded
 torch.Generator, torch runs single-threaded in float32, PNG/JPEG come from PIL.
 
-The contract is shared/design/SPEC.md.  Each pipeline stage is computed here by an
+The contract is docs/SPEC.md.  Each pipeline stage is computed here by an
 independent peer library, so the Rust port is checked against someone else's maths, not
 against a transcription of itself:
 
