@@ -3,10 +3,8 @@
 # same episodes (seed 1000+, disjoint from training's 0..=99 and held-out seeds),
 # then held-out VQA accuracy, then a markdown table (OUT_DIR/table.md).
 # Usage: tools/eval_report.sh [MODEL_DIR] [EPISODES] [OUT_DIR]
-# (POLICIES="model baseline" to run a subset; expert-anticipating is the teacher
-#  since session 9, expert-reactive the one before,
-#  standstill the floor;
-#  VQA_EPISODES=0 skips the VQA check.)
+# (POLICIES="model baseline" to run a subset; expert-anticipating is k2's teacher,
+#  expert-reactive d4–k1's, standstill the floor; VQA_EPISODES=0 skips the VQA check.)
 set -euo pipefail
 model=${1:-weights/tiny}
 episodes=${2:-100}

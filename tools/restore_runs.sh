@@ -1,27 +1,25 @@
 #!/usr/bin/env bash
-# Restores the shipped chain's checkpoints from git history into OUT_DIR (default /tmp/runs),
-# one directory each (model.safetensors + config.json + tokenizer.json), so that the next
-# `trackvla train --init/--tower/--dagger` stage or an evaluation can start without
-# replaying tools/train_tiny.sh (≈ 4 h on 2 cores). Each is the commit that made it weights/tiny.
+# Restores trained checkpoints from git history into OUT_DIR (default /tmp/runs), one directory
+# each (model.safetensors + config.json + tokenizer.json), so that a `trackvla train
+# --init/--tower/--dagger` command of docs/TRAINING.md, tools/step_time.sh or an evaluation can
+# start without replaying tools/train_tiny.sh (≈ 4 h on 2 cores): the chain behind weights/tiny
+# (d7, e1, k1, k2) and the candidates that kept a checkpoint (docs/TRAINING.md, "Candidates").
+# Drives and aggregate caches are not restored: the commands that need them regenerate them.
 # Usage: tools/restore_runs.sh [OUT_DIR]   (run from the repository root)
 set -euo pipefail
 out=${1:-/tmp/runs}
-# name:commit — d7 (session 6), e1 (7), k1 (8), k2 (9).
-chain=(d7:1bad6bd e1:fc5c4c3 k1:136c432 k2:71baa34)
-for spec in "${chain[@]}"; do
-  name=${spec%%:*}
-  commit=${spec##*:}
-  mkdir -p "$out/$name"
+restore() { # NAME COMMIT PATH: the checkpoint folder PATH as commit COMMIT holds it
+  mkdir -p "$out/$1"
   for f in model.safetensors config.json tokenizer.json; do
-    git show "$commit:weights/tiny/$f" > "$out/$name/$f"
+    git show "$2:$3/$f" > "$out/$1/$f"
   done
-  echo "$name <- $commit $(sha1sum < "$out/$name/model.safetensors" | cut -c1-12)"
+  echo "$1 <- $2:$3 $(sha1sum < "$out/$1/model.safetensors" | cut -c1-12)"
+}
+# The chain, name:commit, each as weights/tiny held it.
+for spec in d7:1bad6bd e1:fc5c4c3 k1:136c432 k2:71baa34; do
+  restore "${spec%%:*}" "${spec##*:}" weights/tiny
 done
-# Checkpoints trained but not yet evaluated on 100 episodes (weights/candidates/NAME), as checked in.
-for dir in weights/candidates/*/; do
-  [ -f "$dir/model.safetensors" ] || continue
-  name=$(basename "$dir")
-  mkdir -p "$out/$name"
-  cp "$dir"/{model.safetensors,config.json,tokenizer.json} "$out/$name/"
-  echo "$name <- $dir $(sha1sum < "$out/$name/model.safetensors" | cut -c1-12)"
+# The candidates with a checkpoint (tw8: a tower with m6's LLM; m14's tower is tw8b's).
+for name in k3 k4 m1 m2 m3 m4 m5 m6 m7 m8 m9 m10 m11 m13 m14 m15 m16 tw8; do
+  restore "$name" 113cae2 "weights/candidates/$name"
 done

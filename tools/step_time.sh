@@ -19,7 +19,7 @@ python3 - "$out" "$bin" "$t0" "$t1" "$s0" "$s1" <<'PY'
 import json, statistics, sys
 out, bin, t0, t1, s0, s1 = sys.argv[1:]
 rows = [json.loads(l) for l in open(f"{out}/run/train_log.jsonl")]
-c = [r["secs"] for r in rows]  # elapsed since the optimiser started
+c = [r["secs"] for r in rows]  # seconds from the optimiser's start
 s = [b - a for a, b in zip(c, c[1:])]
 u, k = map(float, open(f"{out}/time").read().split()[-2:])
 print(f"{bin}: {len(s)} steps after the first {sum(s):.1f} s, median {statistics.median(s):.2f} s, "
