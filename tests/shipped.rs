@@ -2,15 +2,16 @@
 //! with no flags) really tracks: a short closed-loop run on fixed seeds the
 //! optimiser never trained on, and the same checkpoint answering through the
 //! server (tracking and VQA). These fail if the shipped model stops tracking.
-//! The thresholds come from measurement (weights/tiny/REPORT.md): on these 10
-//! episodes the shipped model (session 9's k2) scores SR 0.30, TR 0.721
-//! (session 8's k1: SR 0.30, TR 0.696; session 7's e1: SR 0.20, TR 0.716), standing still SR 0.10, TR 0.247,
-//! session 6's model SR 0.30, TR 0.533 (so TR must stay above stand-still +
-//! 0.3: a fall back to session 6's level fails), and the seeded random
-//! checkpoint SR 0.00, TR 0.16. Seed 4242 is
-//! also the training's closed-loop check that picked the checkpoint, so these
-//! episodes flatter it; the report's table uses unseen seeds. Issue 5's
-//! targets (SR ≥ 80 % on STT) are not reached yet.
+//!
+//! The thresholds come from measurement on these 10 episodes: the shipped
+//! model (k2) scores SR 0.30, TR 0.721; its ancestors in the training chain k1
+//! SR 0.30, TR 0.696, e1 SR 0.20, TR 0.716 and d7 SR 0.30, TR 0.533 (so TR
+//! must stay above stand-still + 0.3: a fall back to d7's level fails);
+//! standing still SR 0.10, TR 0.247; the seeded random checkpoint SR 0.00,
+//! TR 0.16. Seed 4242 is also the training's closed-loop check that picked
+//! the checkpoint, so these episodes flatter it; the model card's table uses
+//! unseen seeds. The margins, and how they hold when the arithmetic rounds
+//! differently, are in the test bodies.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -149,7 +150,7 @@ fn shipped_model_answers_through_the_server() {
         // The simulator's recognition questions about this view, answered by
         // the server from the session's frames. The model answers 71.2 % of
         // held-out questions over such windows (REPORT.md) and 4 of these 4
-        // (sessions 7's and 8's models 4, session 6's 3); at least half must be right.
+        // (e1 and k1 4, d7 3); at least half must be right.
         let qs = questions(
             &sim,
             &in_view(&sim),
