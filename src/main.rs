@@ -107,8 +107,11 @@ enum Cmd {
     Eval(trackvla::sim::cli::EvalArgs),
     /// Train the tiny TrackVLA in the simulator and write a checkpoint folder.
     Train(Box<trackvla::train::cli::TrainArgs>),
+    /// The training recipe with diagnostics that measure rather than train
+    /// (perfect tokens, the head alone, label ceilings, the target read-out).
+    TrainDiag(Box<trackvla::train::diag::TrainDiagArgs>),
     /// Redraw a loss-curve PNG from training logs (several runs end to end).
-    Plot(trackvla::train::cli::PlotArgs),
+    Plot(trackvla::train::plot::PlotArgs),
     /// Re-train a checkpoint's vision tower on frames of many simulator scenes
     /// (for `train --tower`); reports held-out colour and bearing checks.
     PretrainTower(trackvla::train::tower::TowerArgs),
@@ -245,7 +248,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Serve(args) => trackvla::server::cli::serve_main(args)?,
         Cmd::Eval(args) => trackvla::sim::cli::run_eval(args)?,
         Cmd::Train(args) => trackvla::train::cli::train_main(*args)?,
-        Cmd::Plot(args) => trackvla::train::cli::plot_main(args)?,
+        Cmd::TrainDiag(args) => trackvla::train::diag::train_diag_main(*args)?,
+        Cmd::Plot(args) => trackvla::train::plot::plot_main(args)?,
         Cmd::PretrainTower(args) => trackvla::train::tower::pretrain_tower_main(args)?,
         Cmd::VqaEval(args) => trackvla::train::cli::vqa_eval_main(args)?,
         Cmd::Client(args) => trackvla::client::cli::client_main(args)?,

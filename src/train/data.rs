@@ -43,7 +43,8 @@ pub struct CollectOptions {
     pub vqa_stride: usize,
     /// Frames a recognition question is asked over: the last `vqa_frames`
     /// up to and including the current one, as a session's VQA sees its
-    /// history window (1: the current frame alone, the recipe of sessions 1–5).
+    /// history window (1: the current frame alone, as tools/train_tiny.sh's
+    /// stages f1–d5 train).
     pub vqa_frames: usize,
     /// Episodes simulated in parallel.
     pub jobs: usize,
@@ -334,7 +335,7 @@ fn run_episodes<T: Send>(
 /// more scenes (rooms, light, people) then fit the rendering time that
 /// [`collect`] spends on consecutive, nearly identical frames: a tower
 /// pre-trained on one collection's few scenes names colours worse on unseen
-/// ones (docs/TRAINING.md, session 14).
+/// ones (docs/TRAINING.md).
 /// Returns the crops and labels, episodes in collection order.
 pub fn tower_frames(
     vision: &VisionConfig,

@@ -1,5 +1,5 @@
 //! A cache of DAgger drives on disk (`trackvla train --drives DIR`): what each
-//! `--dagger` checkpoint executed in its episodes, so a later run replays
+//! `--dagger` checkpoint executed in its episodes, so another run replays
 //! those episodes (the same states, relabelled by its own teacher) without the
 //! checkpoint's forward passes, which are most of a DAgger collection's time.
 //!

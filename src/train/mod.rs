@@ -1,4 +1,4 @@
-//! Training of the tiny TrackVLA (issue 5): tracking samples (expert
+//! Training of the tiny TrackVLA: tracking samples (expert
 //! waypoints) and recognition VQA samples, the loss of SPEC §1, AdamW with
 //! linear warm-up and cosine decay, anchors by K-means++.
 //!
@@ -9,9 +9,16 @@
 pub mod aggregate;
 pub mod cli;
 pub mod data;
+pub mod diag;
 pub mod drives;
+pub mod fit;
+pub mod gather;
 pub mod kmeans;
+pub mod plan;
+pub mod plot;
 pub mod pretrain;
+pub mod report;
+pub mod run;
 pub mod target;
 pub mod tower;
 pub mod vocab;
@@ -115,7 +122,7 @@ pub fn plan_extent(item: &TrackItem) -> Option<f32> {
 /// tail when its extent is at most the `tail`-quantile or at least the
 /// (1 − `tail`)-quantile. These are the plans (backing off from a near
 /// target, striding after a far one) that a condition without the target's
-/// distance compresses towards the mean (docs/TRAINING.md, session 19).
+/// distance compresses towards the mean (docs/TRAINING.md).
 /// `None` for an empty `track` or a `tail` outside (0, 0.5).
 pub fn plan_extent_tails(track: &[TrackItem], tail: f64) -> Option<(f32, f32)> {
     if !(tail > 0.0 && tail < 0.5) {
@@ -152,7 +159,7 @@ pub struct TrainOptions {
     pub steps: usize,
     /// Tracking samples per step.
     pub batch_track: usize,
-    /// VQA samples per step (the issue's recipe: as many as `batch_track`).
+    /// VQA samples per step (the recipe: as many as `batch_track`).
     pub batch_vqa: usize,
     pub lr: f64,
     pub min_lr_ratio: f64,
@@ -211,9 +218,9 @@ impl Default for TrainOptions {
 /// Training-time auxiliary read-out: a linear map from the condition (the
 /// LLM's last hidden state) to the normalised teacher plan, trained by MSE.
 /// It gives the LLM a direct gradient to carry the plan in its last
-/// position, where the anchor classifier can read it (a diagnostic: in
-/// session 5 it did not make the LLM learn this much faster, see
-/// docs/TRAINING.md). Not part of the checkpoint (inference never uses it).
+/// position, where the anchor classifier can read it (docs/TRAINING.md
+/// compares runs with and without it). Not part of the checkpoint
+/// (inference never uses it).
 pub struct PlanProbe {
     w: Var,
     b: Var,

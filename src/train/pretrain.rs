@@ -1,4 +1,4 @@
-//! Vision-tower pre-training on simulator frames (issue 5).
+//! Vision-tower pre-training on simulator frames.
 //!
 //! The paper freezes a CLIP tower that already "knows" people and colours; a
 //! seeded random tower does not, and the LLM cannot learn to find the target
@@ -203,9 +203,9 @@ pub const TARGET_DIMS: usize = T_GLOBAL + GLOBAL;
 ///
 /// The frame channels are there because at the start of LLM training the
 /// last token's attention is nearly uniform over ≈ 280 tokens: a signal that
-/// lives in the few tokens a person covers is diluted fifty-fold (measured:
-/// with *perfect* local tokens tracking did not leave the constant plan in
-/// 500 steps), one present in every token is learned at once. Scene
+/// lives in the few tokens a person covers is diluted fifty-fold (with
+/// *perfect* local tokens tracking does not leave the constant plan in 500
+/// steps), one present in every token is learned at once. Scene
 /// appearance is trained out of the tokens for the same reason.
 ///
 /// Returns the targets `(n, c)` of one frame's `n` fine cells, row-major over
@@ -332,7 +332,7 @@ pub fn copy_tower(from: &TrackVla, to: &TrackVla) -> Result<()> {
 }
 
 /// Sets every tower variable of `to` from the tensors of the same name in a
-/// checkpoint file (a tower pre-trained by an earlier run, reused frozen).
+/// checkpoint file (a tower pre-trained by another run, reused frozen).
 pub fn load_tower(file: &std::path::Path, to: &TrackVla) -> Result<usize> {
     load_vars(file, &tower_vars(to)?, true)
 }

@@ -2,9 +2,9 @@
 //! a linear map from the condition (the LLM's last hidden state) to whether
 //! the target is in the current frame, its bearing and its depth.
 //!
-//! Sessions 15–23 (docs/TRAINING.md) found that the choice among people on
-//! DT and AT is limited by the LLM's condition, not by the action head: the
-//! condition does not carry the target's position on unseen episodes. The
+//! The choice among people on DT and AT is limited by the LLM's condition,
+//! not by the action head (docs/TRAINING.md): the condition does not carry
+//! the target's position on unseen episodes. The
 //! plan read-out ([`super::PlanProbe`]) asks for the plan, a function of
 //! the target *and* the teacher's anticipation; this read-out asks for the
 //! target alone, which the renderer's labels give exactly (the instruction's
@@ -223,7 +223,7 @@ pub struct ReadoutCheck {
     /// R² of the seen target's ln depth on the held-out samples, its mean
     /// absolute error (ln m) there and the constant's: whether the
     /// condition carries how far the target is, which the plan's forward
-    /// extent needs (docs/TRAINING.md, sessions 19 and 25).
+    /// extent needs (docs/TRAINING.md).
     pub depth_r2: f64,
     pub depth_mae: f64,
     pub const_depth_mae: f64,

@@ -7,7 +7,6 @@
 //! accuracy and mean-token bearing R² before and after, on episodes of
 //! another seed.
 
-use std::io::Write;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -18,12 +17,13 @@ use crate::config::TrackVlaConfig;
 use crate::model::loader::{load_for_training, save_checkpoint, LoadOptions};
 use crate::model::TrackVla;
 use crate::progress::bar as progress;
-use crate::train::cli::plot_rows;
 use crate::train::data::{encode_frames, tower_frames, CollectOptions};
+use crate::train::plot::plot_rows;
 use crate::train::pretrain::{
     cell_colour_acc, load_vars, mean_tokens, nearest_r2, pretrain_tower, FrameLabels, NearestValue,
     PretrainOptions, TOWER_PREFIX,
 };
+use crate::train::run::StepLog;
 
 /// `trackvla pretrain-tower` options.
 #[derive(Debug, Clone, clap::Args)]
@@ -169,23 +169,17 @@ pub fn pretrain_tower_main(a: TowerArgs) -> anyhow::Result<()> {
         stop_after: a.stop_after,
         depth_weight: a.depth_weight,
     };
-    let bar = progress(a.steps, "tower", "steps");
-    let mut log = std::io::BufWriter::new(std::fs::File::create(a.out.join("pretrain_log.jsonl"))?);
+    let mut log = StepLog::create(&a.out.join("pretrain_log.jsonl"), a.steps, "tower")?;
     let deadline = Instant::now() + Duration::from_secs_f64(a.minutes * 60.0);
     let rows = pretrain_tower(&model, &crops, &labels, &popts, Some(deadline), |r| {
-        bar.inc(1);
-        if r.step % 10 == 0 {
-            bar.set_message(format!(
+        log.row(r.step, r, || {
+            format!(
                 "loss {:.4} (colour {:.4} acc {:.2} frame {:.4})",
                 r.loss, r.colour, r.colour_acc, r.frame
-            ));
-        }
-        if let Ok(s) = serde_json::to_string(r) {
-            let _ = writeln!(log, "{s}");
-        }
+            )
+        })
     })?;
-    bar.finish();
-    log.flush()?;
+    log.finish()?;
     plot_rows(
         &rows,
         [|r| r.loss, |r| r.cover, |r| r.colour, |r| r.frame],
