@@ -152,7 +152,8 @@ pub struct TrainArgs {
     pub tower: Option<PathBuf>,
     /// Closed-loop check at every held-out check: this many STT and DT
     /// episodes (seed `--loop-seed`) driven by the model; the checkpoint with
-    /// the best mean tracking rate is kept in `OUT/best` (0: off).
+    /// the best mean tracking rate is kept in `OUT/best` (0: off; needs
+    /// `--val-every` > 0).
     #[arg(long, default_value_t = 0)]
     pub loop_check: usize,
     /// DAgger: each of these checkpoints (comma-separated: the iterations so

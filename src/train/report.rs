@@ -140,8 +140,10 @@ pub fn write_meta(
     };
     let t = r.tower;
     let minutes = r.t_start.elapsed().as_secs_f64() / 60.0;
+    // Paths that are not UTF-8 make this an error, not a panic in `json!`.
+    let plan_json = serde_json::to_value(plan)?;
     let mut meta = serde_json::json!({
-        "plan": plan,
+        "plan": plan_json,
         "validation": r.eval.validation,
         "vqa": r.eval.vqa,
         "pretrain": {
