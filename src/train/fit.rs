@@ -173,7 +173,7 @@ impl Checks {
     /// The checks due after `steps` steps: the held-out check and the
     /// closed-loop check, every `--val-every` steps.
     fn after(&mut self, steps: usize, t: &Trainee, enc: &Encoded) -> anyhow::Result<()> {
-        if self.val_every == 0 || steps % self.val_every != 0 {
+        if self.val_every == 0 || !steps.is_multiple_of(self.val_every) {
             return Ok(());
         }
         self.validate(steps, t, enc)?;
@@ -273,7 +273,7 @@ pub fn save(
     checks: &mut Checks,
 ) -> anyhow::Result<()> {
     save_checkpoint(&t.model, t.tok_json.as_bytes(), &plan.out, DType::F32)?;
-    if checks.val_every > 0 && rows.len() % checks.val_every != 0 {
+    if checks.val_every > 0 && !rows.len().is_multiple_of(checks.val_every) {
         checks.closed_loop(rows.len(), t);
     }
     // loss.png: total, MSE, BCE, text.

@@ -263,7 +263,7 @@ impl TrainPlan {
             beta: a.dagger_beta,
             drives: a.drives,
         };
-        let extra = (a.extra_episodes > 0).then(|| ExtraPlan {
+        let extra = (a.extra_episodes > 0).then_some(ExtraPlan {
             episodes: a.extra_episodes,
             tasks: a.extra_tasks,
             cache: a.extra_cache,

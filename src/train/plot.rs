@@ -92,6 +92,18 @@ pub(crate) fn plot_rows<R>(
     plot_series(&series, &[], path)
 }
 
+/// Draws `pretrain_loss.png` in `dir`: total, cover, colour, frame.
+pub(crate) fn plot_pretrain(
+    rows: &[crate::train::pretrain::PretrainRow],
+    dir: &std::path::Path,
+) -> anyhow::Result<()> {
+    plot_rows(
+        rows,
+        [|r| r.loss, |r| r.cover, |r| r.colour, |r| r.frame],
+        &dir.join("pretrain_loss.png"),
+    )
+}
+
 /// Flags of `trackvla plot`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct PlotArgs {

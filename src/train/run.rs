@@ -20,7 +20,7 @@ use crate::train::data::{encode_frames, Collected};
 use crate::train::gather::{self, Collector, Gathered};
 use crate::train::plan::{PretrainPlan, TrainPlan};
 use crate::train::pretrain::{copy_tower, pretrain_tower, PretrainOptions, PretrainRow};
-use crate::train::{fit, kmeans, load_anchors, plot::plot_rows, report, set_anchors, vocab};
+use crate::train::{fit, kmeans, load_anchors, plot::plot_pretrain, report, set_anchors, vocab};
 use crate::train::{trainable_vars, FrameBank, TrackItem};
 
 /// The model being trained, its tokenizer and its config.
@@ -140,7 +140,7 @@ impl StepLog {
         message: impl FnOnce() -> String,
     ) {
         self.bar.inc(1);
-        if step % 10 == 0 {
+        if step.is_multiple_of(10) {
             self.bar.set_message(message());
         }
         if let Ok(s) = serde_json::to_string(row) {
@@ -190,12 +190,7 @@ fn pretrain(
         },
     )?;
     log.finish()?;
-    // pretrain_loss.png: total, cover, colour, frame.
-    plot_rows(
-        &rows,
-        [|r| r.loss, |r| r.cover, |r| r.colour, |r| r.frame],
-        &plan.out.join("pretrain_loss.png"),
-    )?;
+    plot_pretrain(&rows, &plan.out)?;
     Ok(rows)
 }
 

@@ -18,7 +18,7 @@ use crate::model::loader::{load_for_training, save_checkpoint, LoadOptions};
 use crate::model::TrackVla;
 use crate::progress::bar as progress;
 use crate::train::data::{encode_frames, tower_frames, CollectOptions};
-use crate::train::plot::plot_rows;
+use crate::train::plot::plot_pretrain;
 use crate::train::pretrain::{
     cell_colour_acc, load_vars, mean_tokens, nearest_r2, pretrain_tower, FrameLabels, NearestValue,
     PretrainOptions, TOWER_PREFIX,
@@ -180,11 +180,7 @@ pub fn pretrain_tower_main(a: TowerArgs) -> anyhow::Result<()> {
         })
     })?;
     log.finish()?;
-    plot_rows(
-        &rows,
-        [|r| r.loss, |r| r.cover, |r| r.colour, |r| r.frame],
-        &a.out.join("pretrain_loss.png"),
-    )?;
+    plot_pretrain(&rows, &a.out)?;
     let after = tower_checks(&model, (&fit_crops, &fit_labels), (&vcrops, &vlabels))?;
     tracing::info!(%after, "tower checks after");
     save_checkpoint(&model, tok_json.as_bytes(), &a.out, DType::F32)?;
