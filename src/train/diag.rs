@@ -28,7 +28,7 @@ pub struct TrainDiagArgs {
     pub oracle_tokens: bool,
     /// Train only the action head for N steps on the renderer's labels of
     /// the nearest person as its condition, report the held-out check, and
-    /// stop (nothing is saved).
+    /// stop (no checkpoint is written).
     #[arg(long, default_value_t = 0)]
     pub head_probe: usize,
     /// Log how well ridge regressions from the renderer's labels of the
