@@ -30,7 +30,7 @@ pub enum TargetLabel {
     Seen { bearing: f32, ln_depth: f32 },
 }
 
-/// The attributes an instruction names (SPEC's EVT-Bench templates):
+/// The attributes an instruction names (the simulator's EVT-Bench-style templates, docs/SIM.md):
 /// `None` for AT's instruction, which names none that tell people apart.
 fn described(instruction: &str) -> Option<(Option<bool>, Option<u8>, Option<u8>)> {
     let words: Vec<String> = instruction
