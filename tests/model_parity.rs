@@ -60,7 +60,7 @@ fn check_track(name: &str, dtype: DType, tol: f32) {
         let Some(want) = exp.get(key) else {
             let omitted = case["omitted"]
                 .as_array()
-                .map_or(false, |o| o.iter().any(|k| k == key));
+                .is_some_and(|o| o.iter().any(|k| k == key));
             assert!(omitted, "{name}: fixture lacks {key}");
             continue;
         };
