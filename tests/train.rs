@@ -42,10 +42,9 @@ const COLOURS: [(&str, [u8; 3], f32); 2] = [
 ];
 
 /// 40 anchors: the two plans the task asks for, exactly, and 38 plans at other
-/// speeds (0.5 and 1.45), at least 0.4 m (mean waypoint distance) from either.
-/// The nearest anchor to each label is then exact and the classification well
-/// separated, so what the learning test checks is reached with a wide margin on
-/// any machine, however its matmul kernels round.
+/// speeds (0.5 and 1.45), at least 0.49 m (mean waypoint distance) from either.
+/// The nearest anchor to each label is then exact and the choice between the
+/// colours' plans well separated; [`learned`] states the margins its checks keep.
 fn anchors() -> Vec<Vec<f32>> {
     let flat = |p: Vec<[f32; 3]>| p.into_iter().flatten().collect::<Vec<f32>>();
     let mut out: Vec<Vec<f32>> = COLOURS.iter().map(|c| flat(trajectory(c.2))).collect();
