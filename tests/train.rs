@@ -57,7 +57,7 @@ fn anchors() -> Vec<Vec<f32>> {
 }
 
 /// A fault injected into the synthetic task, to show the learning test can fail.
-#[derive(Clone, Copy, PartialEq)]
+#[derive(Clone, Copy)]
 enum Labels {
     /// Each colour's own plan and answer.
     True,
@@ -175,7 +175,8 @@ fn colour_task_options() -> TrainOptions {
     let seed = sample_seed(0);
     TrainOptions {
         // The plateau before the head reads the colour from the condition ends
-        // between steps 450 and 600 on the seeds measured: 1,200 leaves room.
+        // between steps 450 and 600 (sampling seed 0, logged every 50 steps):
+        // 1,200 leaves room.
         steps: 1200,
         batch_track: 8,
         batch_vqa: 2,

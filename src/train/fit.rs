@@ -144,7 +144,11 @@ impl Checks {
             return Ok(());
         }
         match validate(&t.model, &enc.val_bank, &enc.val.track, 16) {
-            Ok(v) => self.log_validation(step, &v)?,
+            Ok(v) => {
+                if let Err(e) = self.log_validation(step, &v) {
+                    tracing::warn!("writing val_log.jsonl failed: {e}");
+                }
+            }
             Err(e) => tracing::warn!("validation failed: {e}"),
         }
         Ok(())

@@ -46,6 +46,9 @@ pub enum PlanError {
     /// The config trains no action head.
     #[error("--config {0}: the config has no action head")]
     NoActionHead(String),
+    /// The plan cannot be written into train_meta.json (a path that is not UTF-8).
+    #[error("the plan cannot be recorded in train_meta.json: {0}")]
+    Unrecordable(String),
 }
 
 /// What the expert episodes are and how their samples are labelled.
@@ -243,6 +246,8 @@ impl TrainPlan {
         }
         let plan = Self::resolve(a, model_config);
         plan.check_inputs()?;
+        // Refused now rather than after the run, when train_meta.json is written.
+        serde_json::to_value(&plan).map_err(|e| PlanError::Unrecordable(e.to_string()))?;
         Ok(plan)
     }
 
@@ -331,8 +336,14 @@ impl TrainPlan {
         if let Some(dir) = &self.start.tower {
             has_files("--tower", dir, &[WEIGHTS])?;
         }
+        // A DAgger checkpoint is loaded as any checkpoint folder is (sharded,
+        // GGUF, LLaVA-style); only its drive and cache keys hash model.safetensors.
+        let hashed = self.dagger.drives.is_some() || self.data_cache.is_some();
         for dir in &self.dagger.checkpoints {
-            has_files("--dagger", dir, &["config.json", WEIGHTS, "tokenizer.json"])?;
+            has_files("--dagger", dir, &["config.json"])?;
+            if hashed {
+                has_files("--dagger", dir, &[WEIGHTS])?;
+            }
         }
         Ok(())
     }
