@@ -32,7 +32,7 @@ use crate::sim::Task;
 pub struct BenchArgs {
     #[arg(long, default_value = "http://127.0.0.1:8080")]
     pub server: String,
-    #[arg(long, env = "TRACKVLA_API_KEY")]
+    #[arg(long, env = "TRACKVLA_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
     /// Robots emulated at once.
     #[arg(long, default_value_t = 1)]

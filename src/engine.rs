@@ -99,6 +99,14 @@ pub struct TrackResult {
     pub batch_size: usize,
 }
 
+impl TrackResult {
+    /// Model time spent on this job: its batch's stage times over the batch size.
+    pub fn model_ms(&self) -> f64 {
+        (self.vision_ms + self.output.times.llm_ms + self.output.times.action_ms)
+            / self.batch_size.max(1) as f64
+    }
+}
+
 /// A question over `history` followed by the new `images`.
 pub struct VqaJob {
     pub history: Vec<FrameTokens>,

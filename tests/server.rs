@@ -4,195 +4,25 @@
 //! checkpoint. Each test starts its own server (own engine, sessions and
 //! metrics) around one model loaded once.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, OnceLock};
+use std::sync::Arc;
 use std::time::Duration;
 
-use futures_util::{SinkExt, StreamExt};
-use image::{ImageFormat, Rgb, RgbImage};
+use futures_util::SinkExt;
+use image::{ImageFormat, RgbImage};
 use reqwest::multipart::{Form, Part};
 use reqwest::StatusCode;
 use serde_json::{json, Value};
-use tokio::net::TcpListener;
-use tokio::sync::oneshot;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::Message;
 
 use trackvla::engine::EngineConfig;
-use trackvla::model::loader::{load_model, LoadOptions};
-use trackvla::model::TrackVla;
 use trackvla::protocol::{ErrorReply, TrackReply};
-use trackvla::server::{run, AppState, ServerConfig};
+use trackvla::server::ServerConfig;
 
-const INSTRUCTION: &str = "follow the man in the red jacket";
-
-fn root() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn model() -> Arc<TrackVla> {
-    static MODEL: OnceLock<Arc<TrackVla>> = OnceLock::new();
-    MODEL
-        .get_or_init(|| {
-            let dir = root().join("weights/tiny");
-            let m = load_model(&dir.display().to_string(), &LoadOptions::default());
-            Arc::new(m.unwrap_or_else(|e| panic!("loading weights/tiny: {e}")))
-        })
-        .clone()
-}
-
-/// A server on 127.0.0.1:0 with its own state; shut down on drop.
-struct Server {
-    base: String,
-    ws_base: String,
-    state: AppState,
-    stop: Option<oneshot::Sender<()>>,
-    task: Option<tokio::task::JoinHandle<std::io::Result<()>>>,
-    http: reqwest::Client,
-}
-
-impl Server {
-    async fn start(config: ServerConfig) -> Self {
-        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = listener.local_addr().unwrap();
-        let state = AppState::new(model(), config).unwrap();
-        let (stop, rx) = oneshot::channel::<()>();
-        let task = tokio::spawn(run(listener, state.clone(), async move {
-            let _ = rx.await;
-        }));
-        Self {
-            base: format!("http://{addr}"),
-            ws_base: format!("ws://{addr}"),
-            state,
-            stop: Some(stop),
-            task: Some(task),
-            http: reqwest::Client::new(),
-        }
-    }
-
-    async fn default() -> Self {
-        Self::start(ServerConfig::default()).await
-    }
-
-    fn url(&self, path: &str) -> String {
-        format!("{}{path}", self.base)
-    }
-
-    /// Creates a session and returns its id.
-    async fn session(&self, body: Value) -> String {
-        let r = self
-            .http
-            .post(self.url("/v1/sessions"))
-            .json(&body)
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), StatusCode::CREATED);
-        let v: Value = r.json().await.unwrap();
-        v["session_id"].as_str().unwrap().to_string()
-    }
-
-    async fn frame(&self, id: &str, bytes: Vec<u8>) -> reqwest::Response {
-        self.http
-            .post(self.url(&format!("/v1/sessions/{id}/frames")))
-            .body(bytes)
-            .send()
-            .await
-            .unwrap()
-    }
-
-    async fn good_frame(&self, id: &str, bytes: Vec<u8>) -> TrackReply {
-        let r = self.frame(id, bytes).await;
-        let status = r.status();
-        let text = r.text().await.unwrap();
-        assert_eq!(status, StatusCode::OK, "{text}");
-        serde_json::from_str(&text).unwrap()
-    }
-
-    async fn metrics(&self) -> String {
-        let r = self.http.get(self.url("/metrics")).send().await.unwrap();
-        assert_eq!(r.status(), StatusCode::OK);
-        r.text().await.unwrap()
-    }
-
-    /// Triggers shutdown and waits for `run` to return.
-    async fn shutdown(mut self) -> std::io::Result<()> {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        match self.task.take() {
-            Some(t) => t.await.unwrap(),
-            None => Ok(()),
-        }
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-    }
-}
-
-/// A small synthetic frame, different for each `i`.
-fn frame_image(i: u32, w: u32, h: u32) -> RgbImage {
-    RgbImage::from_fn(w, h, |x, y| {
-        Rgb([
-            ((x * 3 + i * 17) % 256) as u8,
-            ((y * 5 + i * 29) % 256) as u8,
-            (((x + y) * 2 + i * 7) % 256) as u8,
-        ])
-    })
-}
-
-fn encode(img: &RgbImage, format: ImageFormat) -> Vec<u8> {
-    let mut out = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut out, format).unwrap();
-    out.into_inner()
-}
-
-fn jpeg(i: u32) -> Vec<u8> {
-    encode(&frame_image(i, 96, 72), ImageFormat::Jpeg)
-}
-
-fn png(i: u32) -> Vec<u8> {
-    encode(&frame_image(i, 80, 60), ImageFormat::Png)
-}
-
-fn fixture_frame(i: usize) -> PathBuf {
-    root().join(format!("tests/fixtures/frames/{i:03}.png"))
-}
-
-/// Checks a well-formed tracking reply for the tiny model.
-fn check_reply(r: &TrackReply) {
-    assert_eq!(r.waypoints.len(), 10);
-    assert!(r.waypoints.iter().flatten().all(|v| v.is_finite()));
-    assert!((r.dt - 0.2).abs() < 1e-6);
-    assert!(r.anchor < 40);
-    assert!(r.score.is_finite());
-    let t = &r.timing_ms;
-    assert!(t.vision > 0.0 && t.llm > 0.0 && t.action > 0.0);
-    assert!(t.total >= t.vision + t.llm);
-}
-
-/// Asserts status and error code, returns the message.
-async fn expect_error(r: reqwest::Response, status: StatusCode, code: &str) -> String {
-    assert_eq!(r.status(), status, "expected {status} {code}");
-    let e: ErrorReply = r.json().await.unwrap();
-    assert_eq!(e.error.code, code, "message: {}", e.error.message);
-    assert!(!e.error.message.is_empty());
-    e.error.message
-}
-
-fn track_form(instruction: &str, frames: Vec<Vec<u8>>) -> Form {
-    let mut f = Form::new().text("instruction", instruction.to_string());
-    for (i, b) in frames.into_iter().enumerate() {
-        f = f.part("frame", Part::bytes(b).file_name(format!("{i}.png")));
-    }
-    f
-}
+mod harness;
+use harness::*;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_and_metrics() {
@@ -392,51 +222,6 @@ async fn server_equals_cli() {
     }
 }
 
-/// Sends only the head of a POST announcing `len` body bytes; returns the
-/// status and body of the response.
-async fn raw_post_head(s: &Server, path: &str, len: usize) -> (u16, String) {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let addr = s.base.trim_start_matches("http://");
-    let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
-    let head = format!(
-        "POST {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: image/jpeg\r\nContent-Length: {len}\r\n\r\n"
-    );
-    tcp.write_all(head.as_bytes()).await.unwrap();
-    // Read the response head and its Content-Length body; the server may
-    // keep the connection open, so don't wait for EOF.
-    let mut buf = Vec::new();
-    let read = tokio::time::timeout(Duration::from_secs(10), async {
-        let mut chunk = [0u8; 4096];
-        loop {
-            let text = String::from_utf8_lossy(&buf).to_string();
-            if let Some((head, body)) = text.split_once("\r\n\r\n") {
-                let want = head
-                    .lines()
-                    .find_map(|l| {
-                        let (k, v) = l.split_once(':')?;
-                        k.eq_ignore_ascii_case("content-length")
-                            .then(|| v.trim().parse::<usize>().ok())?
-                    })
-                    .unwrap_or(0);
-                if body.len() >= want {
-                    return (head.to_string(), body.to_string());
-                }
-            }
-            let n = tcp.read(&mut chunk).await.unwrap();
-            assert!(n > 0, "connection closed: {text}");
-            buf.extend_from_slice(&chunk[..n]);
-        }
-    })
-    .await;
-    let (head, body) = read.expect("no answer before the body was sent");
-    let status = head
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    (status, body)
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_inputs_get_clear_errors_and_change_nothing() {
     let s = Server::default().await;
@@ -494,6 +279,7 @@ async fn bad_inputs_get_clear_errors_and_change_nothing() {
     // Bad JSON → 400; missing or mistyped field → 422.
     let r = http
         .post(&sessions)
+        .header("content-type", "application/json")
         .body("{\"instruction\":")
         .send()
         .await
@@ -613,6 +399,11 @@ async fn bad_inputs_get_clear_errors_and_change_nothing() {
 async fn api_key_on_every_v1_route() {
     let s = Server::start(ServerConfig {
         api_key: Some("s3cret".into()),
+        // This test fails authentication many times from one address.
+        auth_failure_rate: trackvla::server::Rate {
+            per_minute: 0,
+            burst: 0,
+        },
         ..Default::default()
     })
     .await;
@@ -824,23 +615,6 @@ async fn full_queue_answers_503() {
     // Nothing is stuck afterwards.
     let id = s.session(json!({ "instruction": INSTRUCTION })).await;
     s.good_frame(&id, jpeg(0)).await;
-}
-
-type Ws =
-    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
-
-/// The next text message as JSON (with a timeout).
-async fn next_reply(ws: &mut Ws) -> Value {
-    loop {
-        let m = tokio::time::timeout(Duration::from_secs(30), ws.next())
-            .await
-            .expect("no reply within 30 s")
-            .expect("stream ended")
-            .unwrap();
-        if let Message::Text(t) = m {
-            return serde_json::from_str(t.as_str()).unwrap();
-        }
-    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

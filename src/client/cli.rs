@@ -18,7 +18,7 @@ pub struct ClientArgs {
     #[arg(long, default_value = "http://127.0.0.1:8080")]
     pub server: String,
     /// Bearer key when the server has one.
-    #[arg(long, env = "TRACKVLA_API_KEY")]
+    #[arg(long, env = "TRACKVLA_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
     /// What to follow. With `--source sim` the episode's instruction is the default.
     #[arg(long)]

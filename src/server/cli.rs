@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use candle_core::DType;
 
-use super::{run, AppState, ServerConfig};
+use super::{run, AppState, Rate, ServerConfig};
 use crate::engine::EngineConfig;
 use crate::model::loader::{load_model, LoadOptions};
 use crate::model::preprocess::ImageLimits;
@@ -73,6 +73,46 @@ pub struct ServeArgs {
     /// Largest accepted image side in pixels.
     #[arg(long, default_value_t = 4096)]
     pub max_image_side: u32,
+    /// Requests decoding frames at once (default: the number of cores).
+    #[arg(long)]
+    pub max_decodes: Option<usize>,
+    /// Browser origin allowed on /v1 routes (repeat, or comma-separated in
+    /// the env); requests with any other `Origin` header get 403. `*` allows all.
+    #[arg(long, env = "TRACKVLA_ALLOWED_ORIGINS", value_delimiter = ',')]
+    pub allowed_origin: Vec<String>,
+    /// Open TCP connections; one more is answered 503 and closed.
+    #[arg(long, default_value_t = 256)]
+    pub max_connections: usize,
+    /// Seconds a client has to send a request's headers.
+    #[arg(long, default_value_t = 10)]
+    pub header_timeout_secs: u64,
+    /// Longest pause, in seconds, between two pieces of a request body.
+    #[arg(long, default_value_t = 10)]
+    pub body_timeout_secs: u64,
+    /// Longest a request may take, in seconds (body and model work included); 408 after.
+    #[arg(long, default_value_t = 60)]
+    pub request_timeout_secs: u64,
+    /// Seconds work in flight may take to finish after SIGINT/SIGTERM (a
+    /// second signal exits at once).
+    #[arg(long, default_value_t = 30)]
+    pub drain_timeout_secs: u64,
+    /// Seconds between pings on a WebSocket stream.
+    #[arg(long, default_value_t = 10)]
+    pub ws_ping_secs: u64,
+    /// Seconds without any client message (pongs included) before a
+    /// WebSocket stream is closed.
+    #[arg(long, default_value_t = 30)]
+    pub ws_idle_secs: u64,
+    /// Sessions one client address may create per minute (burst: --session-burst); 0 = no limit.
+    #[arg(long, default_value_t = 60)]
+    pub session_rate_per_min: u32,
+    /// Sessions one client address may create at once.
+    #[arg(long, default_value_t = 20)]
+    pub session_burst: u32,
+    /// Failed authentications one client address may make per minute (and at
+    /// once) before it is answered 429; 0 = no limit.
+    #[arg(long, default_value_t = 10)]
+    pub auth_failures_per_min: u32,
 }
 
 impl ServeArgs {
@@ -89,14 +129,54 @@ impl ServeArgs {
             self.session_ttl_secs > 0,
             "--session-ttl-secs must be at least 1"
         );
+        for (flag, v) in [
+            ("--max-connections", self.max_connections as u64),
+            ("--header-timeout-secs", self.header_timeout_secs),
+            ("--body-timeout-secs", self.body_timeout_secs),
+            ("--request-timeout-secs", self.request_timeout_secs),
+            ("--drain-timeout-secs", self.drain_timeout_secs),
+            ("--ws-ping-secs", self.ws_ping_secs),
+            ("--ws-idle-secs", self.ws_idle_secs),
+        ] {
+            anyhow::ensure!(v > 0, "{flag} must be at least 1");
+        }
+        anyhow::ensure!(
+            self.max_decodes != Some(0),
+            "--max-decodes must be at least 1"
+        );
+        let api_key = match &self.api_key {
+            Some(k) if k.trim().is_empty() => anyhow::bail!(
+                "the API key (--api-key / TRACKVLA_API_KEY) is set but empty; set a key, or unset it to serve without one"
+            ),
+            k => k.clone(),
+        };
         let limits = ImageLimits::default();
+        let defaults = ServerConfig::default();
         anyhow::ensure!(
             self.max_image_side >= limits.min_side,
             "--max-image-side must be at least {}",
             limits.min_side
         );
+        let secs = Duration::from_secs;
         Ok(ServerConfig {
-            api_key: self.api_key.clone().filter(|k| !k.is_empty()),
+            api_key,
+            allowed_origins: self.allowed_origin.clone(),
+            max_decodes: self.max_decodes.unwrap_or(defaults.max_decodes),
+            max_connections: self.max_connections,
+            header_timeout: secs(self.header_timeout_secs),
+            body_timeout: secs(self.body_timeout_secs),
+            request_timeout: secs(self.request_timeout_secs),
+            drain_timeout: secs(self.drain_timeout_secs),
+            ws_ping_interval: secs(self.ws_ping_secs),
+            ws_idle_timeout: secs(self.ws_idle_secs),
+            session_rate: Rate {
+                per_minute: self.session_rate_per_min,
+                burst: self.session_burst.max(1),
+            },
+            auth_failure_rate: Rate {
+                per_minute: self.auth_failures_per_min,
+                burst: self.auth_failures_per_min.max(1),
+            },
             max_body_bytes: self.max_body_bytes,
             image_limits: ImageLimits {
                 max_side: self.max_image_side,
@@ -217,6 +297,9 @@ pub fn serve_main(args: ServeArgs) -> anyhow::Result<()> {
             .await
             .with_context(|| format!("binding {}; is the port in use?", args.addr))?;
         let local = listener.local_addr()?;
+        if config.api_key.is_none() {
+            tracing::warn!("no API key: every /v1 route is open to anyone who can reach {local}; set TRACKVLA_API_KEY to require one");
+        }
         let auth = if config.api_key.is_some() {
             "API key required"
         } else {
@@ -224,7 +307,19 @@ pub fn serve_main(args: ServeArgs) -> anyhow::Result<()> {
         };
         let state = AppState::new(Arc::new(model), config)?;
         tracing::info!(addr = %local, auth, "listening on http://{local}");
-        run(listener, state, shutdown_signal()).await?;
+        // The first signal drains; a second one exits at once.
+        let (first_tx, first_rx) = tokio::sync::oneshot::channel::<()>();
+        tokio::spawn(async move {
+            shutdown_signal().await;
+            let _ = first_tx.send(());
+            shutdown_signal().await;
+            tracing::warn!("second signal: exiting without finishing work in flight");
+            std::process::exit(130);
+        });
+        run(listener, state, async move {
+            let _ = first_rx.await;
+        })
+        .await?;
         Ok(())
     })
 }

@@ -13,6 +13,11 @@ use crate::protocol::{ErrorDetail, ErrorReply};
 use crate::session::SessionError;
 use crate::Error;
 
+/// The code of an error reply, kept in the response's extensions so the
+/// request counter can count refusals by code.
+#[derive(Debug, Clone, Copy)]
+pub struct ErrorCode(pub &'static str);
+
 /// An error reply: status, stable code, message, optional `Retry-After`.
 #[derive(Debug, Clone)]
 pub struct ApiError {
@@ -44,7 +49,15 @@ impl ApiError {
     pub fn internal(message: impl Into<String>) -> Self {
         Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", message)
     }
-    fn retry_after(mut self, secs: u64) -> Self {
+    pub fn shutting_down() -> Self {
+        Self::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "shutting_down",
+            "the server is shutting down",
+        )
+    }
+    /// Adds `Retry-After: secs`.
+    pub fn with_retry_after(mut self, secs: u64) -> Self {
         self.retry_after_s = Some(secs);
         self
     }
@@ -66,6 +79,7 @@ impl IntoResponse for ApiError {
             tracing::error!(code = self.code, message = %self.message, "request failed");
         }
         let mut resp = (self.status, Json(self.body())).into_response();
+        resp.extensions_mut().insert(ErrorCode(self.code));
         if let Some(s) = self.retry_after_s {
             if let Ok(v) = HeaderValue::from_str(&s.to_string()) {
                 resp.headers_mut().insert(header::RETRY_AFTER, v);
@@ -103,7 +117,7 @@ impl From<EngineError> for ApiError {
         match e {
             EngineError::Busy { .. } => {
                 Self::new(StatusCode::SERVICE_UNAVAILABLE, "queue_full", e.to_string())
-                    .retry_after(1)
+                    .with_retry_after(1)
             }
             EngineError::Closed => Self::new(
                 StatusCode::SERVICE_UNAVAILABLE,
@@ -124,7 +138,7 @@ impl From<SessionError> for ApiError {
                 "session_limit",
                 e.to_string(),
             )
-            .retry_after(retry_after_s),
+            .with_retry_after(retry_after_s),
         }
     }
 }
@@ -166,9 +180,31 @@ fn body_error(status: StatusCode, text: String) -> ApiError {
     }
 }
 
-/// JSON bodies: syntax errors → 400 `bad_json`; a missing or mistyped field
-/// → 422 `invalid_field`. The Content-Type is not required to be JSON, so
-/// plain `curl -d '{…}'` works.
+/// A JSON request body: the `Content-Type` must be `application/json` (415
+/// otherwise, so a cross-origin `text/plain` form post cannot pass as JSON),
+/// then [`parse_json`].
+pub fn json_body<T: serde::de::DeserializeOwned>(
+    headers: &axum::http::HeaderMap,
+    bytes: &[u8],
+) -> Result<T, ApiError> {
+    let ct = headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("");
+    let essence = ct.split(';').next().unwrap_or("").trim();
+    if !essence.eq_ignore_ascii_case("application/json") {
+        let given = if ct.is_empty() { "none" } else { ct };
+        return Err(ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            format!("the body must be JSON with `Content-Type: application/json` (given: {given}); with curl use --json or -H 'Content-Type: application/json'"),
+        ));
+    }
+    parse_json(bytes)
+}
+
+/// JSON text: syntax errors → 400 `bad_json`; a missing or mistyped field
+/// → 422 `invalid_field`.
 pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
     serde_json::from_slice(bytes).map_err(|e| match e.classify() {
         serde_json::error::Category::Data => ApiError::new(

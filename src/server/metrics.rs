@@ -28,6 +28,11 @@ pub struct Metrics {
     pub sessions: IntGauge,
     /// `trackvla_dropped_frames_total`: WebSocket frames superseded by newer ones.
     pub dropped_frames: IntCounter,
+    /// `trackvla_refusals_total{code}`: error replies and refused connections
+    /// by error code (HTTP and WebSocket).
+    pub refusals: IntCounterVec,
+    /// `trackvla_connections`: open TCP connections.
+    pub connections: IntGauge,
 }
 
 impl Metrics {
@@ -67,6 +72,16 @@ impl Metrics {
             "trackvla_dropped_frames_total",
             "WebSocket frames dropped because a newer frame arrived first",
         )?;
+        let refusals = IntCounterVec::new(
+            Opts::new(
+                "trackvla_refusals_total",
+                "Error replies and refused connections by error code",
+            ),
+            &["code"],
+        )?;
+        let connections = IntGauge::new("trackvla_connections", "Open TCP connections")?;
+        registry.register(Box::new(refusals.clone()))?;
+        registry.register(Box::new(connections.clone()))?;
         registry.register(Box::new(requests.clone()))?;
         registry.register(Box::new(request_seconds.clone()))?;
         registry.register(Box::new(stage_seconds.clone()))?;
@@ -87,7 +102,14 @@ impl Metrics {
             jobs_running,
             sessions,
             dropped_frames,
+            refusals,
+            connections,
         })
+    }
+
+    /// Counts one refusal with error `code`.
+    pub fn refused(&self, code: &str) {
+        self.refusals.with_label_values(&[code]).inc();
     }
 
     /// Records one stage's duration in milliseconds.

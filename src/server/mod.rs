@@ -7,55 +7,90 @@
 //! - [`run`]: serves a listener until a shutdown future resolves, then
 //!   finishes work in flight (HTTP requests, WebSocket frames, queued jobs).
 //! - [`routes`]: the handlers; [`ws`]: the WebSocket stream, generic over
-//!   `Sink`/`Stream`; [`error`]: [`ApiError`]; [`metrics`]: Prometheus;
-//!   [`overlay`]: waypoints drawn into frames; [`cli`]: `trackvla serve`.
+//!   `Sink`/`Stream`; [`frames`]: the frame pipeline both share;
+//!   [`error`]: [`ApiError`]; [`metrics`]: Prometheus; [`rate`]: per-client
+//!   rate limits; [`overlay`]: waypoints drawn into frames; [`cli`]:
+//!   `trackvla serve`. The accept loop (connection cap, header timeout,
+//!   drain) and the request guards (key, origin, body size, timeouts) are
+//!   private modules.
 //!
 //! The model runs on [`crate::engine`] threads; sessions live in
 //! [`crate::session`]. See `docs/SERVER.md` for the wire format.
 
 pub mod cli;
+mod conn;
 pub mod error;
+pub mod frames;
 pub mod metrics;
+mod middleware;
 pub mod overlay;
+pub mod rate;
 pub mod routes;
 pub mod ws;
 
 use std::future::Future;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
-use axum::http::{header, StatusCode};
-use axum::middleware::{self, Next};
-use axum::response::{IntoResponse, Response};
+use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post};
 use axum::Router;
 use tokio::net::TcpListener;
-use tokio::sync::watch;
+use tokio::sync::{watch, Semaphore};
 
-use crate::engine::{Engine, EngineConfig};
+use crate::engine::{Engine, EngineConfig, EngineError};
 use crate::model::preprocess::ImageLimits;
 use crate::model::TrackVla;
 use crate::session::SessionStore;
 pub use error::ApiError;
 use metrics::Metrics;
+pub use rate::Rate;
+use rate::RateLimiter;
 
-/// Checked server settings (flags and env resolved in [`cli`]).
+/// Checked server settings (flags and env resolved in [`cli`]). Every limit
+/// and timeout is listed with its flag and the status it answers in
+/// `docs/SERVER.md`.
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
     /// With a key, every `/v1` route needs `Authorization: Bearer KEY`.
     pub api_key: Option<String>,
+    /// Browser origins allowed on `/v1` routes and WebSocket upgrades; a
+    /// request carrying any other `Origin` is refused (403). Requests without
+    /// an `Origin` (robots, curl) are not affected. `*` allows every origin.
+    pub allowed_origins: Vec<String>,
     /// Largest request body (a frame, a multipart upload, a JSON body); 413 above.
     pub max_body_bytes: usize,
     /// Accepted frame sizes, checked before decoding pixels; 400 outside.
     pub image_limits: ImageLimits,
+    /// Requests decoding frames at once (the rest wait their turn).
+    pub max_decodes: usize,
     /// Idle time after which a session expires.
     pub session_ttl: Duration,
     /// Most live sessions; see [`crate::session`] for what happens at the cap.
     pub max_sessions: usize,
     /// Most frames in one stateless `/v1/track` or `/v1/vqa` request.
     pub max_request_frames: usize,
+    /// Open TCP connections; one more is answered 503 and closed.
+    pub max_connections: usize,
+    /// Time a client has to send a request's headers.
+    pub header_timeout: Duration,
+    /// Longest pause between two pieces of a request body.
+    pub body_timeout: Duration,
+    /// Longest a request may take, body read and model work included.
+    pub request_timeout: Duration,
+    /// After a shutdown signal, how long work in flight may take to finish.
+    pub drain_timeout: Duration,
+    /// A WebSocket stream is pinged this often.
+    pub ws_ping_interval: Duration,
+    /// A WebSocket stream with no message (pongs included) for this long is closed.
+    pub ws_idle_timeout: Duration,
+    /// Error replies a WebSocket stream may have unsent; one more closes it (1008).
+    pub ws_max_pending_errors: usize,
+    /// Session creations per client address.
+    pub session_rate: Rate,
+    /// Failed authentications per client address; beyond it, 429.
+    pub auth_failure_rate: Rate,
     pub engine: EngineConfig,
 }
 
@@ -63,11 +98,29 @@ impl Default for ServerConfig {
     fn default() -> Self {
         Self {
             api_key: None,
+            allowed_origins: Vec::new(),
             max_body_bytes: 8 * 1024 * 1024,
             image_limits: ImageLimits::default(),
+            max_decodes: std::thread::available_parallelism().map_or(2, |n| n.get()),
             session_ttl: Duration::from_secs(300),
             max_sessions: 64,
             max_request_frames: 64,
+            max_connections: 256,
+            header_timeout: Duration::from_secs(10),
+            body_timeout: Duration::from_secs(10),
+            request_timeout: Duration::from_secs(60),
+            drain_timeout: Duration::from_secs(30),
+            ws_ping_interval: Duration::from_secs(10),
+            ws_idle_timeout: Duration::from_secs(30),
+            ws_max_pending_errors: 16,
+            session_rate: Rate {
+                per_minute: 60,
+                burst: 20,
+            },
+            auth_failure_rate: Rate {
+                per_minute: 10,
+                burst: 10,
+            },
             engine: EngineConfig::default(),
         }
     }
@@ -78,6 +131,13 @@ struct Shared {
     engine: Engine,
     sessions: SessionStore,
     metrics: Metrics,
+    /// Permits for frame decoding (`max_decodes`).
+    decode_gate: Semaphore,
+    session_rate: RateLimiter,
+    auth_failures: RateLimiter,
+    /// Mean model time per job (ms, as f64 bits): an exponential average of
+    /// the last jobs, for `Retry-After` when the queue is full.
+    job_ms: AtomicU64,
     /// Flips to `true` when shutdown begins; WebSocket streams watch it.
     shutdown_tx: watch::Sender<bool>,
     /// Open WebSocket streams; [`run`] waits for them to finish.
@@ -109,6 +169,10 @@ impl AppState {
         let (shutdown_tx, _) = watch::channel(false);
         Ok(Self {
             inner: Arc::new(Shared {
+                decode_gate: Semaphore::new(config.max_decodes.max(1)),
+                session_rate: RateLimiter::new(config.session_rate),
+                auth_failures: RateLimiter::new(config.auth_failure_rate),
+                job_ms: AtomicU64::new(0f64.to_bits()),
                 config,
                 engine,
                 sessions,
@@ -134,9 +198,59 @@ impl AppState {
     pub fn metrics(&self) -> &Metrics {
         &self.inner.metrics
     }
+    pub(crate) fn decode_gate(&self) -> &Semaphore {
+        &self.inner.decode_gate
+    }
+    pub(crate) fn session_rate(&self) -> &RateLimiter {
+        &self.inner.session_rate
+    }
+    pub(crate) fn auth_failures(&self) -> &RateLimiter {
+        &self.inner.auth_failures
+    }
+    /// Records how long one job took on the model (per job of its batch).
+    pub(crate) fn record_job_ms(&self, ms: f64) {
+        let old = f64::from_bits(self.inner.job_ms.load(Ordering::Relaxed));
+        let new = if old == 0.0 { ms } else { 0.8 * old + 0.2 * ms };
+        self.inner.job_ms.store(new.to_bits(), Ordering::Relaxed);
+    }
+    /// Seconds until the model queue has drained enough to take a job: the
+    /// jobs waiting and running times the mean job time, over the workers;
+    /// never below 1.
+    pub fn queue_wait_secs(&self) -> u64 {
+        let e = self.engine();
+        let job_s = f64::from_bits(self.inner.job_ms.load(Ordering::Relaxed)) / 1e3;
+        let ahead = (e.queue_depth() + e.running()) as f64;
+        let workers = e.config().workers.max(1) as f64;
+        (ahead * job_s / workers).ceil().max(1.0) as u64
+    }
+    /// A full queue refused at once (503 `queue_full`), before any decoding.
+    pub(crate) fn check_queue_room(&self) -> Result<(), ApiError> {
+        let e = self.engine();
+        if e.queue_depth() >= e.config().queue_capacity {
+            return Err(self.engine_error(EngineError::Busy {
+                capacity: e.config().queue_capacity,
+            }));
+        }
+        Ok(())
+    }
+    /// An engine failure as a reply; a full queue says how long it will take
+    /// to drain.
+    pub(crate) fn engine_error(&self, e: EngineError) -> ApiError {
+        let busy = matches!(e, EngineError::Busy { .. });
+        let err = ApiError::from(e);
+        if busy {
+            err.with_retry_after(self.queue_wait_secs())
+        } else {
+            err
+        }
+    }
     /// Resolves once shutdown has begun.
     pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
         self.inner.shutdown_tx.subscribe()
+    }
+    /// Whether shutdown has begun.
+    pub fn shutting_down(&self) -> bool {
+        *self.inner.shutdown_tx.borrow()
     }
     /// Registers an open WebSocket stream.
     pub fn stream_opened(&self) -> StreamGuard {
@@ -155,8 +269,12 @@ impl AppState {
     }
 }
 
-/// The router of every SPEC §4 route.
+/// The router of every SPEC §4 route, with the request guards of
+/// [`middleware`]: `/v1` routes check the origin, the key and the body size;
+/// every route is timed, counted and bounded by the request timeout, and a
+/// panicking handler answers 500 instead of dropping the connection.
 pub fn app(state: AppState) -> Router {
+    use axum::middleware::from_fn_with_state as guard;
     let v1 = Router::new()
         .route("/v1/sessions", post(routes::create_session))
         .route(
@@ -172,107 +290,31 @@ pub fn app(state: AppState) -> Router {
         .route("/v1/sessions/{id}/vqa", post(routes::session_vqa))
         .route("/v1/track", post(routes::track_multipart))
         .route("/v1/vqa", post(routes::vqa_multipart))
-        .route_layer(middleware::from_fn_with_state(
-            state.clone(),
-            refuse_oversized,
-        ))
-        .route_layer(middleware::from_fn_with_state(state.clone(), require_key));
+        .route_layer(guard(state.clone(), middleware::refuse_oversized))
+        .route_layer(guard(state.clone(), middleware::require_key))
+        .route_layer(guard(state.clone(), middleware::check_origin));
     Router::new()
         .route("/healthz", get(routes::healthz))
         .route("/metrics", get(routes::metrics))
         .merge(v1)
-        .route_layer(middleware::from_fn_with_state(state.clone(), count_request))
+        .route_layer(guard(state.clone(), middleware::request_timeout))
+        .route_layer(guard(state.clone(), middleware::count_request))
         .fallback(routes::not_found)
         .method_not_allowed_fallback(routes::method_not_allowed)
         .layer(DefaultBodyLimit::max(state.config().max_body_bytes))
+        .layer(tower_http::timeout::RequestBodyTimeoutLayer::new(
+            state.config().body_timeout,
+        ))
+        .layer(tower_http::catch_panic::CatchPanicLayer::custom(
+            middleware::panic_reply,
+        ))
         .with_state(state)
-}
-
-/// Constant-time comparison, so the key cannot be guessed byte by byte.
-fn same_key(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
-
-/// `Authorization: Bearer KEY` on every `/v1` route when a key is set.
-async fn require_key(
-    State(state): State<AppState>,
-    req: Request,
-    next: Next,
-) -> Result<Response, ApiError> {
-    if let Some(key) = &state.config().api_key {
-        let given = req
-            .headers()
-            .get(header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .map(str::trim);
-        match given {
-            Some(g) if same_key(g.as_bytes(), key.as_bytes()) => {}
-            Some(_) => {
-                return Err(ApiError::new(
-                    StatusCode::UNAUTHORIZED,
-                    "unauthorized",
-                    "wrong API key",
-                ))
-            }
-            None => {
-                return Err(ApiError::new(
-                    StatusCode::UNAUTHORIZED,
-                    "unauthorized",
-                    "missing API key; send `Authorization: Bearer KEY`",
-                ))
-            }
-        }
-    }
-    Ok(next.run(req).await)
-}
-
-/// Refuses a body whose `Content-Length` is over the limit before reading
-/// it (413), so a client learns at once and no bandwidth is wasted. Bodies
-/// without a length are cut off at the limit by `DefaultBodyLimit` (also 413).
-async fn refuse_oversized(
-    State(state): State<AppState>,
-    req: Request,
-    next: Next,
-) -> Result<Response, ApiError> {
-    let max = state.config().max_body_bytes;
-    let len = req
-        .headers()
-        .get(header::CONTENT_LENGTH)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.parse::<u64>().ok());
-    if let Some(len) = len.filter(|&l| l > max as u64) {
-        return Err(ApiError::new(
-            StatusCode::PAYLOAD_TOO_LARGE,
-            "body_too_large",
-            format!("the body has {len} bytes, more than the limit of {max}; send smaller frames (JPEG) or raise --max-body-bytes"),
-        ));
-    }
-    Ok(next.run(req).await)
-}
-
-/// Counts every routed request by route template and status, and times it.
-async fn count_request(State(state): State<AppState>, req: Request, next: Next) -> Response {
-    let route = req
-        .extensions()
-        .get::<MatchedPath>()
-        .map(|p| p.as_str().to_owned())
-        .unwrap_or_else(|| "unmatched".into());
-    let t = Instant::now();
-    let resp = next.run(req).await;
-    let m = state.metrics();
-    m.requests
-        .with_label_values(&[route.as_str(), resp.status().as_str()])
-        .inc();
-    m.request_seconds
-        .with_label_values(&[route.as_str()])
-        .observe(t.elapsed().as_secs_f64());
-    resp.into_response()
 }
 
 /// Serves `listener` until `shutdown` resolves, then stops accepting,
 /// finishes every HTTP request and WebSocket frame in flight and every job
-/// already queued, and returns. Expired sessions are swept meanwhile.
+/// already queued, and returns — within `drain_timeout`: work still running
+/// then is abandoned (logged). Expired sessions are swept meanwhile.
 pub async fn run(
     listener: TcpListener,
     state: AppState,
@@ -298,31 +340,37 @@ pub async fn run(
             }
         })
     };
-    let on_shutdown = {
+    let connections = conn::accept(listener, state.clone(), shutdown).await;
+    tracing::info!("shutting down: finishing work in flight");
+    state.begin_shutdown();
+    sweeper.abort();
+    let drain = {
         let state = state.clone();
         async move {
-            shutdown.await;
-            tracing::info!("shutting down: finishing work in flight");
-            state.begin_shutdown();
+            connections.shutdown().await;
+            // Upgraded WebSocket connections are not tracked by hyper; they saw
+            // the shutdown signal and finish their frame in flight.
+            while state.open_streams() > 0 {
+                tokio::time::sleep(Duration::from_millis(10)).await;
+            }
+            let engine = state.engine().clone();
+            if tokio::task::spawn_blocking(move || engine.shutdown())
+                .await
+                .is_err()
+            {
+                tracing::error!("engine shutdown panicked");
+            }
         }
     };
-    let served = axum::serve(listener, app(state.clone()))
-        .with_graceful_shutdown(on_shutdown)
-        .await;
-    sweeper.abort();
-    // Upgraded WebSocket connections are not tracked by axum; they saw the
-    // shutdown signal and finish their frame in flight. Wait for them (bounded).
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while state.open_streams() > 0 && Instant::now() < deadline {
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    let engine = state.engine().clone();
-    if tokio::task::spawn_blocking(move || engine.shutdown())
-        .await
-        .is_err()
-    {
-        tracing::error!("engine shutdown panicked");
+    let limit = state.config().drain_timeout;
+    if tokio::time::timeout(limit, drain).await.is_err() {
+        tracing::warn!(
+            secs = limit.as_secs_f64(),
+            streams = state.open_streams(),
+            jobs = state.engine().queue_depth() + state.engine().running(),
+            "drain deadline passed; stopping with work unfinished"
+        );
     }
     tracing::info!("server stopped");
-    served
+    Ok(())
 }

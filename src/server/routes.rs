@@ -1,6 +1,7 @@
 //! HTTP handlers of SPEC §4. Each reads and checks its input, hands the model
 //! work to the engine and shapes the reply; every failure is an [`ApiError`].
 
+use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -9,21 +10,19 @@ use axum::extract::multipart::{Multipart, MultipartRejection};
 use axum::extract::rejection::BytesRejection;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::WebSocketUpgrade;
-use axum::extract::{Path, State};
-use axum::http::{header, StatusCode};
+use axum::extract::{ConnectInfo, Path, State};
+use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
-use image::RgbImage;
+use axum::{Extension, Json};
 use serde_json::json;
 
-use super::error::{parse_json, ApiError};
+use super::error::{json_body, ApiError};
+use super::frames::{check_text, decode_frames, session_frame, track_reply, TextKind};
 use super::{overlay, AppState};
-use crate::engine::{TrackJob, TrackResult, VqaJob};
+use crate::engine::{TrackJob, VqaJob};
 use crate::model::preprocess::decode_image;
 use crate::model::Noise;
-use crate::protocol::{
-    CreateSessionReply, CreateSessionRequest, TimingMs, TrackReply, VqaReply, VqaRequest,
-};
+use crate::protocol::{CreateSessionReply, CreateSessionRequest, TrackReply, VqaReply, VqaRequest};
 use crate::session::Session;
 
 use crate::elapsed_ms as ms;
@@ -74,39 +73,27 @@ pub async fn method_not_allowed() -> ApiError {
     )
 }
 
-/// Which prompt a user text goes into.
-#[derive(Clone, Copy)]
-pub(crate) enum TextKind {
-    Instruction,
-    Question,
-}
-
-/// Validates an instruction or question before any frame is processed: not
-/// empty, no marker tokens, and it fits the context with a full history
-/// window (instruction) or one frame and the answer (question). A hopeless
-/// text is refused when the session is made or the request arrives, not after
-/// the vision tower has run.
-pub(crate) async fn check_text(
-    state: &AppState,
-    text: String,
-    kind: TextKind,
-) -> Result<(), ApiError> {
-    let model = state.engine().model().clone();
-    tokio::task::spawn_blocking(move || match kind {
-        TextKind::Instruction => model.track_prompt_len(model.config.history_frames, &text),
-        TextKind::Question => model.vqa_prompt_len(1, &text),
-    })
-    .await
-    .map_err(|e| ApiError::internal(e.to_string()))??;
-    Ok(())
-}
-
-/// `POST /v1/sessions` {"instruction", "seed"?, "zero_noise"?} → 201 {"session_id"}.
+/// `POST /v1/sessions` {"instruction", "seed"?, "zero_noise"?} → 201
+/// {"session_id"}; at most `--session-rate-per-min` per client address.
 pub async fn create_session(
     State(state): State<AppState>,
+    peer: Option<Extension<ConnectInfo<SocketAddr>>>,
+    headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
-    let req: CreateSessionRequest = parse_json(&body?)?;
+    let req: CreateSessionRequest = json_body(&headers, &body?)?;
+    let ip = peer.map_or(std::net::IpAddr::V4(std::net::Ipv4Addr::UNSPECIFIED), |p| {
+        p.0 .0.ip()
+    });
+    if let Err(wait) = state.session_rate().take(ip) {
+        let secs = wait.as_secs_f64().ceil().max(1.0) as u64;
+        return Err(ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "rate_limited",
+            format!("too many sessions created from this address; retry in {secs} s"),
+        )
+        .with_retry_after(secs));
+    }
     check_text(&state, req.instruction.clone(), TextKind::Instruction).await?;
     let noise = if req.zero_noise {
         Noise::Zero
@@ -144,121 +131,6 @@ fn session(state: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
         .ok_or_else(|| ApiError::session_not_found(id))
 }
 
-/// Decodes frames on the blocking pool (never on a tokio worker).
-async fn decode_frames(
-    state: &AppState,
-    frames: Vec<Bytes>,
-) -> Result<(Vec<RgbImage>, f64), ApiError> {
-    let limits = state.config().image_limits;
-    let t = Instant::now();
-    let images = tokio::task::spawn_blocking(move || {
-        frames
-            .iter()
-            .enumerate()
-            .map(|(i, b)| {
-                decode_image(b, limits).map_err(|e| {
-                    let mut err = ApiError::from(e);
-                    if frames.len() > 1 {
-                        err.message = format!("frame {i}: {}", err.message);
-                    }
-                    err
-                })
-            })
-            .collect::<Result<Vec<_>, ApiError>>()
-    })
-    .await
-    .map_err(|e| ApiError::internal(e.to_string()))??;
-    Ok((images, ms(t)))
-}
-
-/// The reply to a tracking step, with every stage timed into the metrics.
-fn track_reply(
-    state: &AppState,
-    session_id: Option<String>,
-    frame_index: u64,
-    res: &TrackResult,
-    decode_ms: f64,
-    start: Instant,
-    dropped_frames: Option<u64>,
-) -> TrackReply {
-    let out = &res.output;
-    let timing = TimingMs {
-        decode: decode_ms,
-        vision: res.vision_ms,
-        llm: out.times.llm_ms,
-        action: out.times.action_ms,
-        total: ms(start),
-    };
-    let m = state.metrics();
-    m.observe_ms("decode", timing.decode);
-    m.observe_ms("vision", timing.vision);
-    m.observe_ms("llm", timing.llm);
-    m.observe_ms("action", timing.action);
-    m.observe_ms("total", timing.total);
-    let dt = state
-        .model()
-        .config
-        .action_head
-        .as_ref()
-        .map(|a| a.waypoint_dt)
-        .unwrap_or(0.0);
-    TrackReply {
-        session_id,
-        frame_index,
-        waypoints: out.best.clone(),
-        dt,
-        score: out.best_score,
-        anchor: out.best_index,
-        timing_ms: timing,
-        dropped_frames,
-    }
-}
-
-/// One frame of a session: decode, encode once, track with the session's
-/// history window, then slide the window. Holding the session's lock for the
-/// whole step answers a session's frames one at a time, in arrival order.
-/// On any error the session is left as it was (the frame does not count).
-pub(crate) async fn session_frame(
-    state: &AppState,
-    session: &Arc<Session>,
-    frame: Bytes,
-    dropped_frames: Option<u64>,
-) -> Result<TrackReply, ApiError> {
-    let _active = session.activate();
-    let mut st = session.state.lock().await;
-    if session.is_removed() {
-        return Err(ApiError::session_not_found(&session.id));
-    }
-    let start = Instant::now();
-    let (images, decode_ms) = decode_frames(state, vec![frame.clone()]).await?;
-    let job = TrackJob {
-        history: st.history.iter().cloned().collect(),
-        images,
-        instruction: st.instruction.clone(),
-        noise: st.noise.clone(),
-    };
-    let res = state.engine().track(job).await?;
-    let tokens = res
-        .new_frames
-        .first()
-        .cloned()
-        .ok_or_else(|| ApiError::internal("the engine returned no frame tokens"))?;
-    st.push_frame(tokens, state.model().config.history_frames);
-    let index = st.next_index;
-    st.next_index += 1;
-    st.last_frame = Some((frame, res.output.best.clone()));
-    drop(st);
-    Ok(track_reply(
-        state,
-        Some(session.id.clone()),
-        index,
-        &res,
-        decode_ms,
-        start,
-        dropped_frames,
-    ))
-}
-
 /// `POST /v1/sessions/{id}/frames`, body = one JPEG or PNG → [`TrackReply`].
 pub async fn post_frame(
     State(state): State<AppState>,
@@ -275,13 +147,15 @@ pub async fn post_frame(
 pub async fn session_vqa(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<VqaReply>, ApiError> {
-    let req: VqaRequest = parse_json(&body?)?;
+    let req: VqaRequest = json_body(&headers, &body?)?;
     let s = session(&state, &id)?;
     check_text(&state, req.question.clone(), TextKind::Question).await?;
     let _active = s.activate();
     let history = s.state.lock().await.history.iter().cloned().collect();
+    state.check_queue_room()?;
     let start = Instant::now();
     let out = state
         .engine()
@@ -290,7 +164,9 @@ pub async fn session_vqa(
             images: Vec::new(),
             question: req.question,
         })
-        .await?;
+        .await
+        .map_err(|e| state.engine_error(e))?;
+    state.record_job_ms(out.vision_ms + out.llm_ms);
     state.metrics().observe_ms("llm", out.llm_ms);
     state.metrics().observe_ms("total", ms(start));
     Ok(Json(VqaReply { answer: out.answer }))
@@ -448,6 +324,7 @@ pub async fn track_multipart(
     let instruction = up.text.unwrap_or_default();
     check_text(&state, instruction.clone(), TextKind::Instruction).await?;
     let n = up.frames.len() as u64;
+    state.check_queue_room()?;
     let start = Instant::now();
     // Only the current frame and the last `history_frames` before it reach the
     // model; older ones are not decoded or encoded.
@@ -469,7 +346,9 @@ pub async fn track_multipart(
             instruction,
             noise,
         })
-        .await?;
+        .await
+        .map_err(|e| state.engine_error(e))?;
+    state.record_job_ms(res.model_ms());
     Ok(Json(track_reply(
         &state,
         None,
@@ -489,6 +368,7 @@ pub async fn vqa_multipart(
     let up = read_upload(&state, mp, "question", false).await?;
     let question = up.text.unwrap_or_default();
     check_text(&state, question.clone(), TextKind::Question).await?;
+    state.check_queue_room()?;
     let start = Instant::now();
     let (images, decode_ms) = decode_frames(&state, up.frames).await?;
     let out = state
@@ -498,7 +378,9 @@ pub async fn vqa_multipart(
             images,
             question,
         })
-        .await?;
+        .await
+        .map_err(|e| state.engine_error(e))?;
+    state.record_job_ms(out.vision_ms + out.llm_ms);
     let m = state.metrics();
     m.observe_ms("decode", decode_ms);
     m.observe_ms("vision", out.vision_ms);

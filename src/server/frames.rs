@@ -1,0 +1,177 @@
+//! The frame pipeline that HTTP routes and WebSocket streams share: text
+//! checks, bounded decoding, one session step, and the tracking reply.
+//!
+//! Cheap refusals come first: a full model queue is answered before a frame
+//! is decoded, and decoding runs on the blocking pool behind a gate of
+//! `--max-decodes` permits, so a burst of large frames cannot take every core
+//! or every byte of memory at once.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::body::Bytes;
+use image::RgbImage;
+
+use super::error::ApiError;
+use super::AppState;
+use crate::elapsed_ms as ms;
+use crate::engine::{TrackJob, TrackResult};
+use crate::model::preprocess::decode_image;
+use crate::protocol::{TimingMs, TrackReply};
+use crate::session::Session;
+
+/// Which prompt a user text goes into.
+#[derive(Clone, Copy)]
+pub(crate) enum TextKind {
+    Instruction,
+    Question,
+}
+
+/// Validates an instruction or question before any frame is processed: not
+/// empty, no marker tokens, and it fits the context with a full history
+/// window (instruction) or one frame and the answer (question). A hopeless
+/// text is refused when the session is made or the request arrives, not after
+/// the vision tower has run.
+pub(crate) async fn check_text(
+    state: &AppState,
+    text: String,
+    kind: TextKind,
+) -> Result<(), ApiError> {
+    let model = state.engine().model().clone();
+    tokio::task::spawn_blocking(move || match kind {
+        TextKind::Instruction => model.track_prompt_len(model.config.history_frames, &text),
+        TextKind::Question => model.vqa_prompt_len(1, &text),
+    })
+    .await
+    .map_err(|e| ApiError::internal(e.to_string()))??;
+    Ok(())
+}
+
+/// Decodes frames on the blocking pool (never on a tokio worker), at most
+/// `--max-decodes` requests at once; a request waits for its turn (bounded by
+/// the request timeout).
+pub(crate) async fn decode_frames(
+    state: &AppState,
+    frames: Vec<Bytes>,
+) -> Result<(Vec<RgbImage>, f64), ApiError> {
+    let limits = state.config().image_limits;
+    let t = Instant::now();
+    let _permit = state
+        .decode_gate()
+        .acquire()
+        .await
+        .map_err(|_| ApiError::shutting_down())?;
+    let images = tokio::task::spawn_blocking(move || {
+        frames
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
+                decode_image(b, limits).map_err(|e| {
+                    let mut err = ApiError::from(e);
+                    if frames.len() > 1 {
+                        err.message = format!("frame {i}: {}", err.message);
+                    }
+                    err
+                })
+            })
+            .collect::<Result<Vec<_>, ApiError>>()
+    })
+    .await
+    .map_err(|e| ApiError::internal(e.to_string()))??;
+    Ok((images, ms(t)))
+}
+
+/// The reply to a tracking step, with every stage timed into the metrics.
+pub(crate) fn track_reply(
+    state: &AppState,
+    session_id: Option<String>,
+    frame_index: u64,
+    res: &TrackResult,
+    decode_ms: f64,
+    start: Instant,
+    dropped_frames: Option<u64>,
+) -> TrackReply {
+    let out = &res.output;
+    let timing = TimingMs {
+        decode: decode_ms,
+        vision: res.vision_ms,
+        llm: out.times.llm_ms,
+        action: out.times.action_ms,
+        total: ms(start),
+    };
+    let m = state.metrics();
+    m.observe_ms("decode", timing.decode);
+    m.observe_ms("vision", timing.vision);
+    m.observe_ms("llm", timing.llm);
+    m.observe_ms("action", timing.action);
+    m.observe_ms("total", timing.total);
+    let dt = state
+        .model()
+        .config
+        .action_head
+        .as_ref()
+        .map(|a| a.waypoint_dt)
+        .unwrap_or(0.0);
+    TrackReply {
+        session_id,
+        frame_index,
+        waypoints: out.best.clone(),
+        dt,
+        score: out.best_score,
+        anchor: out.best_index,
+        timing_ms: timing,
+        dropped_frames,
+    }
+}
+
+/// One frame of a session: decode, encode once, track with the session's
+/// history window, then slide the window. Holding the session's lock for the
+/// whole step answers a session's frames one at a time, in arrival order.
+/// On any error the session is left as it was (the frame does not count).
+pub(crate) async fn session_frame(
+    state: &AppState,
+    session: &Arc<Session>,
+    frame: Bytes,
+    dropped_frames: Option<u64>,
+) -> Result<TrackReply, ApiError> {
+    let _active = session.activate();
+    // Cheap refusals before waiting for the session or decoding anything.
+    state.check_queue_room()?;
+    let mut st = session.state.lock().await;
+    if session.is_removed() {
+        return Err(ApiError::session_not_found(&session.id));
+    }
+    let start = Instant::now();
+    let (images, decode_ms) = decode_frames(state, vec![frame.clone()]).await?;
+    let job = TrackJob {
+        history: st.history.iter().cloned().collect(),
+        images,
+        instruction: st.instruction.clone(),
+        noise: st.noise.clone(),
+    };
+    let res = state
+        .engine()
+        .track(job)
+        .await
+        .map_err(|e| state.engine_error(e))?;
+    state.record_job_ms(res.model_ms());
+    let tokens = res
+        .new_frames
+        .first()
+        .cloned()
+        .ok_or_else(|| ApiError::internal("the engine returned no frame tokens"))?;
+    st.push_frame(tokens, state.model().config.history_frames);
+    let index = st.next_index;
+    st.next_index += 1;
+    st.last_frame = Some((frame, res.output.best.clone()));
+    drop(st);
+    Ok(track_reply(
+        state,
+        Some(session.id.clone()),
+        index,
+        &res,
+        decode_ms,
+        start,
+        dropped_frames,
+    ))
+}
