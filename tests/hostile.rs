@@ -1,0 +1,429 @@
+//! The server against hostile or broken clients: each test sends the bad
+//! input (or plays the fault), checks the answer the limit promises
+//! (docs/SERVER.md, "Limits and timeouts"), then checks that a good request
+//! still succeeds. Time cases use short configured timeouts.
+
+use std::time::{Duration, Instant};
+
+use futures_util::{SinkExt, StreamExt};
+use reqwest::StatusCode;
+use serde_json::json;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpStream;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
+use tokio_tungstenite::tungstenite::Message;
+
+use trackvla::server::{Rate, ServerConfig};
+
+mod harness;
+use harness::*;
+
+fn addr(s: &Server) -> String {
+    s.base.trim_start_matches("http://").to_string()
+}
+
+/// Reads until the server closes the connection; `Err` if it is still open
+/// after `limit`. Returns what was read.
+async fn read_to_close(tcp: &mut TcpStream, limit: Duration) -> Result<String, String> {
+    let mut buf = Vec::new();
+    let r = tokio::time::timeout(limit, async {
+        let mut chunk = [0u8; 4096];
+        loop {
+            match tcp.read(&mut chunk).await {
+                Ok(0) | Err(_) => return,
+                Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            }
+        }
+    })
+    .await;
+    let text = String::from_utf8_lossy(&buf).to_string();
+    r.map(|_| text.clone()).map_err(|_| text)
+}
+
+/// A good request after the fault: a session answers a frame.
+async fn still_serves(s: &Server) {
+    let id = s.session(json!({ "instruction": INSTRUCTION })).await;
+    let r = s.good_frame(&id, jpeg(0)).await;
+    check_reply(&r);
+}
+
+fn refusals(metrics: &str, code: &str) -> f64 {
+    let key = format!("trackvla_refusals_total{{code=\"{code}\"}} ");
+    metrics
+        .lines()
+        .find_map(|l| l.strip_prefix(&key))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(0.0)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn half_sent_headers_and_bodies_are_cut_off() {
+    let s = Server::start(ServerConfig {
+        header_timeout: Duration::from_millis(500),
+        body_timeout: Duration::from_millis(500),
+        ..Default::default()
+    })
+    .await;
+    // Headers that never end: the connection is closed after the header timeout.
+    let mut tcp = TcpStream::connect(addr(&s)).await.unwrap();
+    let t = Instant::now();
+    tcp.write_all(b"POST /v1/sessions HTTP/1.1\r\nHost: x\r\n")
+        .await
+        .unwrap();
+    read_to_close(&mut tcp, Duration::from_secs(5))
+        .await
+        .expect("half-sent headers still open after 5 s");
+    assert!(t.elapsed() >= Duration::from_millis(400), "{:?}", t.elapsed());
+    // A body that stops coming: answered (400 bad_body) after the body timeout.
+    let mut tcp = TcpStream::connect(addr(&s)).await.unwrap();
+    let id = s.session(json!({ "instruction": INSTRUCTION })).await;
+    let head = format!(
+        "POST /v1/sessions/{id}/frames HTTP/1.1\r\nHost: x\r\nContent-Length: 1000\r\n\r\n0123456789"
+    );
+    tcp.write_all(head.as_bytes()).await.unwrap();
+    let text = read_to_close(&mut tcp, Duration::from_secs(5))
+        .await
+        .expect("half-sent body still open after 5 s");
+    assert!(
+        text.starts_with("HTTP/1.1 400") || text.starts_with("HTTP/1.1 408"),
+        "{text}"
+    );
+    still_serves(&s).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_trickled_body_meets_the_request_timeout() {
+    let s = Server::start(ServerConfig {
+        request_timeout: Duration::from_secs(1),
+        ..Default::default()
+    })
+    .await;
+    let id = s.session(json!({ "instruction": INSTRUCTION })).await;
+    let mut tcp = TcpStream::connect(addr(&s)).await.unwrap();
+    let head = format!(
+        "POST /v1/sessions/{id}/frames HTTP/1.1\r\nHost: x\r\nContent-Length: 100000\r\n\r\n"
+    );
+    tcp.write_all(head.as_bytes()).await.unwrap();
+    let t = Instant::now();
+    // One byte every 100 ms: never idle long enough for the body timeout.
+    let mut reply = Vec::new();
+    while t.elapsed() < Duration::from_secs(5) {
+        let _ = tcp.write_all(b"x").await;
+        let mut chunk = [0u8; 4096];
+        if let Ok(Ok(n)) =
+            tokio::time::timeout(Duration::from_millis(100), tcp.read(&mut chunk)).await
+        {
+            if n == 0 {
+                break;
+            }
+            reply.extend_from_slice(&chunk[..n]);
+            if reply.windows(4).any(|w| w == b"\r\n\r\n") {
+                break;
+            }
+        }
+    }
+    let text = String::from_utf8_lossy(&reply);
+    assert!(text.starts_with("HTTP/1.1 408"), "{text}");
+    assert!(text.contains("request_timeout"), "{text}");
+    assert!(t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
+    still_serves(&s).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_drain_has_a_deadline() {
+    let s = Server::start(ServerConfig {
+        drain_timeout: Duration::from_millis(500),
+        body_timeout: Duration::from_secs(60),
+        ..Default::default()
+    })
+    .await;
+    let id = s.session(json!({ "instruction": INSTRUCTION })).await;
+    // A body that never finishes keeps its connection busy.
+    let mut tcp = TcpStream::connect(addr(&s)).await.unwrap();
+    let head = format!(
+        "POST /v1/sessions/{id}/frames HTTP/1.1\r\nHost: x\r\nContent-Length: 1000\r\n\r\n01234"
+    );
+    tcp.write_all(head.as_bytes()).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let t = Instant::now();
+    tokio::time::timeout(Duration::from_secs(5), s.shutdown())
+        .await
+        .expect("shutdown waited past its drain deadline")
+        .unwrap();
+    assert!(t.elapsed() >= Duration::from_millis(400), "{:?}", t.elapsed());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_over_the_cap_get_503() {
+    let s = Server::start(ServerConfig {
+        max_connections: 2,
+        ..Default::default()
+    })
+    .await;
+    let idle1 = TcpStream::connect(addr(&s)).await.unwrap();
+    let _idle2 = TcpStream::connect(addr(&s)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let mut third = TcpStream::connect(addr(&s)).await.unwrap();
+    let text = read_to_close(&mut third, Duration::from_secs(5))
+        .await
+        .expect("the connection over the cap stays open");
+    assert!(text.starts_with("HTTP/1.1 503"), "{text}");
+    assert!(text.contains("connection_limit") && text.contains("retry-after: 1"));
+    drop(idle1);
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let m = s.metrics().await;
+    assert_eq!(refusals(&m, "connection_limit"), 1.0, "{m}");
+    assert!(m.contains("trackvla_connections "), "{m}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn only_allowed_origins_and_json_content_types_pass() {
+    let s = Server::start(ServerConfig {
+        allowed_origins: vec!["https://console.example".into()],
+        ..Default::default()
+    })
+    .await;
+    let body = json!({ "instruction": INSTRUCTION }).to_string();
+    let sessions = s.url("/v1/sessions");
+    // A cross-origin "simple" request (text/plain, no preflight).
+    let r = s
+        .http
+        .post(&sessions)
+        .header("origin", "https://evil.example")
+        .header("content-type", "text/plain")
+        .body(body.clone())
+        .send()
+        .await
+        .unwrap();
+    expect_error(r, StatusCode::FORBIDDEN, "origin_not_allowed").await;
+    // Same-origin-less text/plain (e.g. curl -d) is refused for its type.
+    for ct in [
+        Some("text/plain"),
+        Some("application/x-www-form-urlencoded"),
+        None,
+    ] {
+        let mut req = s.http.post(&sessions).body(body.clone());
+        if let Some(ct) = ct {
+            req = req.header("content-type", ct);
+        }
+        let r = req.send().await.unwrap();
+        expect_error(r, StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type").await;
+    }
+    // Multipart from a foreign page: refused by origin.
+    let r = s
+        .http
+        .post(s.url("/v1/track"))
+        .header("origin", "null")
+        .multipart(track_form(INSTRUCTION, vec![jpeg(0)]))
+        .send()
+        .await
+        .unwrap();
+    expect_error(r, StatusCode::FORBIDDEN, "origin_not_allowed").await;
+    // The allowed origin and a JSON type with parameters pass.
+    let r = s
+        .http
+        .post(&sessions)
+        .header("origin", "https://console.example")
+        .header("content-type", "application/json; charset=utf-8")
+        .body(body.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::CREATED);
+    let id = r.json::<serde_json::Value>().await.unwrap()["session_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // A WebSocket upgrade from a foreign page is refused too.
+    let mut req = format!("{}/v1/sessions/{id}/stream", s.ws_base)
+        .into_client_request()
+        .unwrap();
+    req.headers_mut()
+        .insert("origin", "https://evil.example".parse().unwrap());
+    match tokio_tungstenite::connect_async(req).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(resp)) => {
+            assert_eq!(resp.status(), 403)
+        }
+        other => panic!("upgrade from a foreign origin: {:?}", other.map(|_| ())),
+    }
+    let m = s.metrics().await;
+    assert_eq!(refusals(&m, "origin_not_allowed"), 3.0, "{m}");
+    assert_eq!(refusals(&m, "unsupported_media_type"), 3.0, "{m}");
+    still_serves(&s).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn session_creation_and_failed_keys_are_rate_limited() {
+    let s = Server::start(ServerConfig {
+        api_key: Some("k3y".into()),
+        session_rate: Rate {
+            per_minute: 60,
+            burst: 3,
+        },
+        auth_failure_rate: Rate {
+            per_minute: 60,
+            burst: 3,
+        },
+        ..Default::default()
+    })
+    .await;
+    let sessions = s.url("/v1/sessions");
+    let body = json!({ "instruction": INSTRUCTION });
+    // The scheme is case-insensitive.
+    for _ in 0..3 {
+        let r = s
+            .http
+            .post(&sessions)
+            .header("authorization", "bearer k3y")
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::CREATED);
+    }
+    let r = s
+        .http
+        .post(&sessions)
+        .bearer_auth("k3y")
+        .json(&body)
+        .send()
+        .await
+        .unwrap();
+    let retry: u64 = r.headers()["retry-after"].to_str().unwrap().parse().unwrap();
+    assert!((1..=2).contains(&retry), "Retry-After {retry}");
+    expect_error(r, StatusCode::TOO_MANY_REQUESTS, "rate_limited").await;
+    // Guessing keys: three wrong ones, then even the right key waits.
+    for _ in 0..3 {
+        let r = s
+            .http
+            .post(s.url("/v1/track"))
+            .bearer_auth("guess")
+            .send()
+            .await
+            .unwrap();
+        expect_error(r, StatusCode::UNAUTHORIZED, "unauthorized").await;
+    }
+    let r = s
+        .http
+        .post(s.url("/v1/track"))
+        .bearer_auth("k3y")
+        .multipart(track_form(INSTRUCTION, vec![jpeg(0)]))
+        .send()
+        .await
+        .unwrap();
+    expect_error(r, StatusCode::TOO_MANY_REQUESTS, "rate_limited").await;
+    let m = s.metrics().await;
+    assert_eq!(refusals(&m, "rate_limited"), 2.0, "{m}");
+    assert_eq!(refusals(&m, "unauthorized"), 3.0, "{m}");
+    // One token a second comes back.
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+    let r = s
+        .http
+        .post(s.url("/v1/track"))
+        .bearer_auth("k3y")
+        .multipart(track_form(INSTRUCTION, vec![jpeg(0)]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+}
+
+async fn open_stream(s: &Server, id: &str) -> Ws {
+    let req = format!("{}/v1/sessions/{id}/stream", s.ws_base)
+        .into_client_request()
+        .unwrap();
+    tokio_tungstenite::connect_async(req).await.unwrap().0
+}
+
+/// The close frame's code, reading (and discarding) everything before it.
+async fn close_code(ws: &mut Ws, limit: Duration) -> Option<CloseCode> {
+    tokio::time::timeout(limit, async {
+        while let Some(m) = ws.next().await {
+            match m {
+                Ok(Message::Close(f)) => return f.map(|f| f.code),
+                Ok(_) => {}
+                Err(_) => return None,
+            }
+        }
+        None
+    })
+    .await
+    .expect("the stream was not closed in time")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_quiet_stream_is_closed_and_its_session_expires() {
+    let s = Server::start(ServerConfig {
+        ws_idle_timeout: Duration::from_millis(600),
+        ws_ping_interval: Duration::from_secs(60),
+        session_ttl: Duration::from_millis(300),
+        ..Default::default()
+    })
+    .await;
+    let id = s.session(json!({ "instruction": INSTRUCTION })).await;
+    let mut ws = open_stream(&s, &id).await;
+    let t = Instant::now();
+    // Hold the stream well past the TTL while reading nothing from it.
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    assert!(s.state.sessions().get(&id).is_some(), "alive while streamed");
+    let code = close_code(&mut ws, Duration::from_secs(5)).await;
+    assert_eq!(code, Some(CloseCode::Normal));
+    assert!(t.elapsed() >= Duration::from_millis(550), "{:?}", t.elapsed());
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let r = s.frame(&id, jpeg(0)).await;
+    expect_error(r, StatusCode::NOT_FOUND, "session_not_found").await;
+    still_serves(&s).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_live_stream_is_pinged_and_kept() {
+    let s = Server::start(ServerConfig {
+        ws_idle_timeout: Duration::from_millis(600),
+        ws_ping_interval: Duration::from_millis(150),
+        ..Default::default()
+    })
+    .await;
+    let id = s.session(json!({ "instruction": INSTRUCTION })).await;
+    let mut ws = open_stream(&s, &id).await;
+    // Reading answers pings (tungstenite replies with pongs), so the stream
+    // stays open well past the idle timeout.
+    let mut pings = 0;
+    let until = Instant::now() + Duration::from_millis(1500);
+    while let Ok(m) = tokio::time::timeout_at(until.into(), ws.next()).await {
+        match m {
+            Some(Ok(Message::Ping(_))) => pings += 1,
+            other => panic!("unexpected {other:?}"),
+        }
+    }
+    assert!(pings >= 5, "{pings} pings in 1.5 s at 150 ms");
+    ws.send(Message::Binary(jpeg(0).into())).await.unwrap();
+    let v = next_reply(&mut ws).await;
+    assert_eq!(v["frame_index"], 0, "{v}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unread_error_replies_are_bounded_then_the_stream_closes() {
+    let s = Server::start(ServerConfig {
+        ws_max_pending_errors: 16,
+        ..Default::default()
+    })
+    .await;
+    let id = s.session(json!({ "instruction": INSTRUCTION })).await;
+    let mut ws = open_stream(&s, &id).await;
+    // One-byte bad messages with the replies unread, until the server stops
+    // taking them (each error reply is ~150 bytes: the socket buffers fill).
+    let mut sent = 0u64;
+    let t = Instant::now();
+    while sent < 400_000 && t.elapsed() < Duration::from_secs(60) {
+        match tokio::time::timeout(Duration::from_secs(2), ws.send(Message::Text("x".into()))).await
+        {
+            Ok(Ok(())) => sent += 1,
+            _ => break,
+        }
+    }
+    assert!(sent < 400_000, "all {sent} bad messages were taken");
+    let code = close_code(&mut ws, Duration::from_secs(30)).await;
+    assert_eq!(code, Some(CloseCode::Policy), "after {sent} messages");
+    still_serves(&s).await;
+}
