@@ -74,7 +74,11 @@ async fn half_sent_headers_and_bodies_are_cut_off() {
     read_to_close(&mut tcp, Duration::from_secs(5))
         .await
         .expect("half-sent headers still open after 5 s");
-    assert!(t.elapsed() >= Duration::from_millis(400), "{:?}", t.elapsed());
+    assert!(
+        t.elapsed() >= Duration::from_millis(400),
+        "{:?}",
+        t.elapsed()
+    );
     // A body that stops coming: answered (400 bad_body) after the body timeout.
     let mut tcp = TcpStream::connect(addr(&s)).await.unwrap();
     let id = s.session(json!({ "instruction": INSTRUCTION })).await;
@@ -151,7 +155,11 @@ async fn shutdown_drain_has_a_deadline() {
         .await
         .expect("shutdown waited past its drain deadline")
         .unwrap();
-    assert!(t.elapsed() >= Duration::from_millis(400), "{:?}", t.elapsed());
+    assert!(
+        t.elapsed() >= Duration::from_millis(400),
+        "{:?}",
+        t.elapsed()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -208,7 +216,12 @@ async fn only_allowed_origins_and_json_content_types_pass() {
             req = req.header("content-type", ct);
         }
         let r = req.send().await.unwrap();
-        expect_error(r, StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type").await;
+        expect_error(
+            r,
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+        )
+        .await;
     }
     // Multipart from a foreign page: refused by origin.
     let r = s
@@ -290,7 +303,11 @@ async fn session_creation_and_failed_keys_are_rate_limited() {
         .send()
         .await
         .unwrap();
-    let retry: u64 = r.headers()["retry-after"].to_str().unwrap().parse().unwrap();
+    let retry: u64 = r.headers()["retry-after"]
+        .to_str()
+        .unwrap()
+        .parse()
+        .unwrap();
     assert!((1..=2).contains(&retry), "Retry-After {retry}");
     expect_error(r, StatusCode::TOO_MANY_REQUESTS, "rate_limited").await;
     // Guessing keys: three wrong ones, then even the right key waits.
@@ -366,10 +383,17 @@ async fn a_quiet_stream_is_closed_and_its_session_expires() {
     let t = Instant::now();
     // Hold the stream well past the TTL while reading nothing from it.
     tokio::time::sleep(Duration::from_millis(400)).await;
-    assert!(s.state.sessions().get(&id).is_some(), "alive while streamed");
+    assert!(
+        s.state.sessions().get(&id).is_some(),
+        "alive while streamed"
+    );
     let code = close_code(&mut ws, Duration::from_secs(5)).await;
     assert_eq!(code, Some(CloseCode::Normal));
-    assert!(t.elapsed() >= Duration::from_millis(550), "{:?}", t.elapsed());
+    assert!(
+        t.elapsed() >= Duration::from_millis(550),
+        "{:?}",
+        t.elapsed()
+    );
     tokio::time::sleep(Duration::from_millis(500)).await;
     let r = s.frame(&id, jpeg(0)).await;
     expect_error(r, StatusCode::NOT_FOUND, "session_not_found").await;
@@ -426,4 +450,72 @@ async fn unread_error_replies_are_bounded_then_the_stream_closes() {
     let code = close_code(&mut ws, Duration::from_secs(30)).await;
     assert_eq!(code, Some(CloseCode::Policy), "after {sent} messages");
     still_serves(&s).await;
+}
+
+/// The binary: an empty key refuses to start; no key is logged as open;
+/// `--help` never prints the key from the environment; a second signal exits
+/// at once while the first one drains.
+#[cfg(unix)]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_binary_guards_its_key_and_obeys_a_second_signal() {
+    let bin = env!("CARGO_BIN_EXE_trackvla");
+    let out = std::process::Command::new(bin)
+        .args(["serve", "--addr", "127.0.0.1:0"])
+        .env("TRACKVLA_API_KEY", "")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("set but empty"), "{err}");
+    for cmd in ["serve", "client", "bench", "eval"] {
+        let out = std::process::Command::new(bin)
+            .args([cmd, "--help"])
+            .env("TRACKVLA_API_KEY", "topsecret-key")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(text.contains("TRACKVLA_API_KEY"), "{cmd}: {text}");
+        assert!(
+            !text.contains("topsecret-key"),
+            "{cmd} --help prints the key"
+        );
+    }
+
+    let mut child = spawn_serve(
+        &["--drain-timeout-secs", "60", "--body-timeout-secs", "60"],
+        &[],
+    )
+    .await;
+    assert!(child.log().contains("no API key"), "{}", child.log());
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", child.addr);
+    let r = http
+        .post(format!("{base}/v1/sessions"))
+        .json(&json!({ "instruction": INSTRUCTION }))
+        .send()
+        .await
+        .unwrap();
+    let id = r.json::<serde_json::Value>().await.unwrap()["session_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // A body that never finishes holds the drain.
+    let mut tcp = TcpStream::connect(&child.addr).await.unwrap();
+    let head = format!(
+        "POST /v1/sessions/{id}/frames HTTP/1.1\r\nHost: x\r\nContent-Length: 1000\r\n\r\n01234"
+    );
+    tcp.write_all(head.as_bytes()).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    child.signal("-TERM");
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    assert!(
+        child.process.try_wait().unwrap().is_none(),
+        "exited with a request in flight after one signal"
+    );
+    child.signal("-TERM");
+    let status = tokio::time::timeout(Duration::from_secs(5), child.process.wait())
+        .await
+        .expect("a second signal did not exit at once")
+        .unwrap();
+    assert_eq!(status.code(), Some(130), "{}", child.log());
 }

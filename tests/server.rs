@@ -782,33 +782,8 @@ async fn shutdown_finishes_work_in_flight() {
 #[cfg(unix)]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn serve_binary_starts_and_stops_on_sigterm() {
-    use tokio::io::{AsyncBufReadExt, BufReader};
-    let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_trackvla"))
-        .arg("serve")
-        .env("TRACKVLA_ADDR", "127.0.0.1:0")
-        .env("TRACKVLA_API_KEY", "k")
-        .env("NO_COLOR", "1")
-        .env("RUST_LOG", "info")
-        .current_dir(std::env::temp_dir())
-        .stderr(std::process::Stdio::piped())
-        .kill_on_drop(true)
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-    let addr = tokio::time::timeout(Duration::from_secs(60), async {
-        while let Some(line) = lines.next_line().await.unwrap() {
-            if let Some(rest) = line.split("listening on http://").nth(1) {
-                let addr: String = rest
-                    .chars()
-                    .take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':')
-                    .collect();
-                return addr;
-            }
-        }
-        panic!("server exited before listening");
-    })
-    .await
-    .unwrap();
+    let mut child = spawn_serve(&[], &[("TRACKVLA_API_KEY", "k")]).await;
+    let addr = child.addr.clone();
     let base = format!("http://{addr}");
     let http = reqwest::Client::new();
     let r = http.get(format!("{base}/healthz")).send().await.unwrap();
@@ -827,13 +802,8 @@ async fn serve_binary_starts_and_stops_on_sigterm() {
         .await
         .unwrap();
     assert_eq!(r.status(), StatusCode::OK);
-    let pid = child.id().unwrap().to_string();
-    let kill = std::process::Command::new("kill")
-        .args(["-TERM", &pid])
-        .status()
-        .unwrap();
-    assert!(kill.success());
-    let status = tokio::time::timeout(Duration::from_secs(30), child.wait())
+    child.signal("-TERM");
+    let status = tokio::time::timeout(Duration::from_secs(30), child.process.wait())
         .await
         .unwrap()
         .unwrap();

@@ -251,3 +251,71 @@ pub async fn next_reply(ws: &mut Ws) -> Value {
         }
     }
 }
+
+/// A `trackvla serve` child process on 127.0.0.1:0 (default model, run from
+/// a temporary dir so the embedded copy is used), with its stderr collected.
+pub struct Child {
+    pub process: tokio::process::Child,
+    pub addr: String,
+    pub log: Arc<std::sync::Mutex<String>>,
+}
+
+impl Child {
+    pub fn log(&self) -> String {
+        self.log.lock().map(|l| l.clone()).unwrap_or_default()
+    }
+    /// Sends `signal` (e.g. "-TERM") to the process.
+    pub fn signal(&self, signal: &str) {
+        let pid = self.process.id().expect("running").to_string();
+        let ok = std::process::Command::new("kill")
+            .args([signal, &pid])
+            .status()
+            .unwrap();
+        assert!(ok.success());
+    }
+}
+
+/// Starts `trackvla serve ARGS` with `envs` and waits until it listens.
+pub async fn spawn_serve(args: &[&str], envs: &[(&str, &str)]) -> Child {
+    use tokio::io::{AsyncBufReadExt, BufReader};
+    let mut cmd = tokio::process::Command::new(env!("CARGO_BIN_EXE_trackvla"));
+    cmd.arg("serve")
+        .args(args)
+        .env("TRACKVLA_ADDR", "127.0.0.1:0")
+        .env_remove("TRACKVLA_API_KEY")
+        .env("NO_COLOR", "1")
+        .env("RUST_LOG", "info")
+        .current_dir(std::env::temp_dir())
+        .stderr(std::process::Stdio::piped())
+        .kill_on_drop(true);
+    for (k, v) in envs {
+        cmd.env(k, v);
+    }
+    let mut process = cmd.spawn().unwrap();
+    let mut lines = BufReader::new(process.stderr.take().unwrap()).lines();
+    let log = Arc::new(std::sync::Mutex::new(String::new()));
+    let addr = tokio::time::timeout(Duration::from_secs(60), async {
+        while let Some(line) = lines.next_line().await.unwrap() {
+            log.lock().unwrap().push_str(&format!("{line}\n"));
+            if let Some(rest) = line.split("listening on http://").nth(1) {
+                let addr: String = rest
+                    .chars()
+                    .take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':')
+                    .collect();
+                return addr;
+            }
+        }
+        panic!("server exited before listening:\n{}", log.lock().unwrap());
+    })
+    .await
+    .unwrap();
+    let sink = log.clone();
+    tokio::spawn(async move {
+        while let Ok(Some(line)) = lines.next_line().await {
+            if let Ok(mut l) = sink.lock() {
+                l.push_str(&format!("{line}\n"));
+            }
+        }
+    });
+    Child { process, addr, log }
+}
