@@ -519,3 +519,77 @@ async fn the_binary_guards_its_key_and_obeys_a_second_signal() {
         .unwrap();
     assert_eq!(status.code(), Some(130), "{}", child.log());
 }
+
+/// `VmHWM` (peak resident set) of a process, in MiB.
+fn peak_rss_mib(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kib: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap();
+    kib / 1024.0
+}
+
+/// Many large frames at once cost bounded memory: each frame is cut to the
+/// tower's crop as soon as it is decoded, and at most `--max-decodes`
+/// requests decode at a time. Four requests of 33 frames of 2048×2048
+/// 16-bit RGBA (4 MP each, within the pixel budget; ≈ 12 MiB each as RGB)
+/// would hold 1.6 GiB of decoded frames if kept until the model ran.
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn many_large_frames_cost_bounded_memory() {
+    let child = spawn_serve(&["--max-decodes", "2"], &[]).await;
+    let pid = child.process.id().unwrap();
+    let base = format!("http://{}", child.addr);
+    let http = reqwest::Client::new();
+    let small = http
+        .post(format!("{base}/v1/track"))
+        .multipart(track_form(INSTRUCTION, vec![jpeg(0)]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(small.status(), StatusCode::OK);
+    let before = peak_rss_mib(pid);
+    let big = {
+        let img = image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_fn(2048, 2048, |x, y| {
+            image::Rgba([(x * 32) as u16, (y * 32) as u16, 30000, 65535])
+        });
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+        out.into_inner()
+    };
+    let frames = vec![big; 33];
+    assert!(
+        frames.iter().map(Vec::len).sum::<usize>() < 8 << 20,
+        "under the body limit"
+    );
+    let mut tasks = Vec::new();
+    for _ in 0..4 {
+        let (http, url, frames) = (http.clone(), format!("{base}/v1/track"), frames.clone());
+        tasks.push(tokio::spawn(async move {
+            http.post(url)
+                .multipart(track_form(INSTRUCTION, frames))
+                .send()
+                .await
+                .unwrap()
+                .status()
+        }));
+    }
+    for t in tasks {
+        assert_eq!(t.await.unwrap(), StatusCode::OK);
+    }
+    let after = peak_rss_mib(pid);
+    eprintln!("peak RSS {before:.0} MiB → {after:.0} MiB");
+    assert!(
+        after - before < 400.0,
+        "peak RSS grew {before:.0} → {after:.0} MiB"
+    );
+    let r = http
+        .post(format!("{base}/v1/track"))
+        .multipart(track_form(INSTRUCTION, vec![jpeg(1)]))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+}

@@ -16,7 +16,7 @@ use super::error::ApiError;
 use super::AppState;
 use crate::elapsed_ms as ms;
 use crate::engine::{TrackJob, TrackResult};
-use crate::model::preprocess::decode_image;
+use crate::model::preprocess::{decode_image, resize_center_crop};
 use crate::protocol::{TimingMs, TrackReply};
 use crate::session::Session;
 
@@ -49,12 +49,16 @@ pub(crate) async fn check_text(
 
 /// Decodes frames on the blocking pool (never on a tokio worker), at most
 /// `--max-decodes` requests at once; a request waits for its turn (bounded by
-/// the request timeout).
+/// the request timeout). Each frame is cut to the vision tower's centre crop
+/// as soon as it is decoded (SPEC §1.1; the tower's own preprocessing leaves a
+/// crop unchanged), so a request holds one full-size frame at a time and the
+/// model worker receives only crops.
 pub(crate) async fn decode_frames(
     state: &AppState,
     frames: Vec<Bytes>,
 ) -> Result<(Vec<RgbImage>, f64), ApiError> {
     let limits = state.config().image_limits;
+    let size = state.model().config.vision.image_size;
     let t = Instant::now();
     let _permit = state
         .decode_gate()
@@ -66,13 +70,15 @@ pub(crate) async fn decode_frames(
             .iter()
             .enumerate()
             .map(|(i, b)| {
-                decode_image(b, limits).map_err(|e| {
-                    let mut err = ApiError::from(e);
-                    if frames.len() > 1 {
-                        err.message = format!("frame {i}: {}", err.message);
-                    }
-                    err
-                })
+                decode_image(b, limits)
+                    .map(|img| resize_center_crop(&img, size))
+                    .map_err(|e| {
+                        let mut err = ApiError::from(e);
+                        if frames.len() > 1 {
+                            err.message = format!("frame {i}: {}", err.message);
+                        }
+                        err
+                    })
             })
             .collect::<Result<Vec<_>, ApiError>>()
     })
