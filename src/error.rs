@@ -41,6 +41,25 @@ pub enum Error {
     },
     #[error("prompt has {tokens} tokens, more than the context of {limit}")]
     PromptTooLong { tokens: usize, limit: usize },
+    #[error("the {what} is {bytes} bytes; the limit is {max}")]
+    TextTooLong {
+        /// `instruction` or `question`.
+        what: &'static str,
+        bytes: usize,
+        max: usize,
+    },
+    #[error("the {what} must not contain the tokenizer's special token {token:?}")]
+    SpecialToken {
+        /// `instruction` or `question`.
+        what: &'static str,
+        /// The special or added token found in the text, as written there.
+        token: String,
+    },
+    #[error("the deadline passed {stage}")]
+    DeadlineExceeded {
+        /// Where the work stopped, e.g. `after the LLM`.
+        stage: &'static str,
+    },
     #[error("invalid input: {0}")]
     Invalid(String),
     #[error("this checkpoint has no action head; it can answer questions but not track")]

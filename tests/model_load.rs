@@ -172,7 +172,7 @@ fn preset_and_prompt_errors() {
     ));
     assert!(matches!(
         m.track(&[], &f[0], "go <image_sep> now", &noise),
-        Err(Error::Invalid(_))
+        Err(Error::SpecialToken { .. })
     ));
     let long = "follow the person ".repeat(800);
     assert!(matches!(

@@ -56,6 +56,68 @@ pub struct FrameTokens {
     pub fine: Tensor,
 }
 
+/// What a frame contributes as context before the current frame (tracking
+/// history) or as a VQA frame: its coarse tokens. Implemented by
+/// [`FrameTokens`] (just encoded) and [`HistoryFrame`] (kept by a session),
+/// so the model reads either without converting.
+pub trait HistoryTokens {
+    /// `(coarse², C)`
+    fn coarse(&self) -> &Tensor;
+}
+
+impl HistoryTokens for FrameTokens {
+    fn coarse(&self) -> &Tensor {
+        &self.coarse
+    }
+}
+
+/// A frame kept in a session's history window: its coarse tokens only, in
+/// storage of its own (see [`HistoryFrame::new`]). A history frame's fine
+/// tokens are never read again (tracking and VQA see history frames coarse)
+/// and are 16× the coarse ones at the 7B grids, so they are not kept.
+#[derive(Debug, Clone)]
+pub struct HistoryFrame {
+    coarse: Tensor,
+}
+
+impl HistoryFrame {
+    /// Copies `coarse` `(coarse², C)` into storage of its own. A frame's
+    /// tokens come out of the vision tower as a view into the whole batch's
+    /// tensor; keeping that view would pin the batch (up to `max_batch`
+    /// frames) for as long as the frame stays in a history window.
+    /// `Tensor::copy` would not do: it clones the whole underlying storage,
+    /// and `contiguous` returns the view itself when it is already
+    /// contiguous. The copy is also detached from any autograd graph.
+    pub fn new(coarse: &Tensor) -> Result<Self> {
+        Ok(Self {
+            coarse: coarse.force_contiguous()?.detach(),
+        })
+    }
+
+    /// The history frame of freshly encoded `tokens` (their fine tokens are
+    /// dropped: history frames are read coarse only).
+    pub fn from_tokens(tokens: &FrameTokens) -> Result<Self> {
+        Self::new(&tokens.coarse)
+    }
+
+    /// `(coarse², C)`
+    pub fn coarse(&self) -> &Tensor {
+        &self.coarse
+    }
+}
+
+impl HistoryTokens for HistoryFrame {
+    fn coarse(&self) -> &Tensor {
+        HistoryFrame::coarse(self)
+    }
+}
+
+impl<T: HistoryTokens + ?Sized> HistoryTokens for &T {
+    fn coarse(&self) -> &Tensor {
+        (**self).coarse()
+    }
+}
+
 /// Everything computed for a batch of frames, for dumps and parity checks.
 #[derive(Debug, Clone)]
 pub struct EncodedFrames {
@@ -90,11 +152,13 @@ pub struct StageTimes {
     pub action_ms: f64,
 }
 
-/// One tracking step's inputs, for [`TrackVla::track_batch`].
+/// One tracking step's inputs, for [`TrackVla::track_batch`]. The history
+/// is any [`HistoryTokens`]: just-encoded [`FrameTokens`] (the default) or a
+/// session's [`HistoryFrame`]s.
 #[derive(Debug, Clone)]
-pub struct TrackRequest<'a> {
+pub struct TrackRequest<'a, H = FrameTokens> {
     /// Frames before the current one, oldest first (windowed to `history_frames`).
-    pub history: &'a [FrameTokens],
+    pub history: &'a [H],
     pub current: &'a FrameTokens,
     pub instruction: &'a str,
     pub noise: Noise,
@@ -409,7 +473,21 @@ impl TrackVla {
     /// the action head as one left-padded batch; each output equals its own
     /// [`TrackVla::track`] (padding is masked and RoPE is relative). Stage
     /// times are those of the whole batch.
-    pub fn track_batch(&self, reqs: &[TrackRequest]) -> Result<Vec<TrackOutput>> {
+    pub fn track_batch<H: HistoryTokens>(
+        &self,
+        reqs: &[TrackRequest<'_, H>],
+    ) -> Result<Vec<TrackOutput>> {
+        self.track_batch_until(reqs, None)
+    }
+
+    /// [`TrackVla::track_batch`] that stops between the LLM and the action
+    /// head with [`Error::DeadlineExceeded`] when `deadline` has passed, so a
+    /// late batch does not also pay for the action head.
+    pub fn track_batch_until<H: HistoryTokens>(
+        &self,
+        reqs: &[TrackRequest<'_, H>],
+        deadline: Option<Instant>,
+    ) -> Result<Vec<TrackOutput>> {
         let head = self.action_head.as_ref().ok_or(Error::NoActionHead)?;
         if reqs.is_empty() {
             return Ok(Vec::new());
@@ -421,7 +499,7 @@ impl TrackVla {
             let window = &r.history[r.history.len().saturating_sub(self.config.history_frames)..];
             let prompt = self.prompts.track(window.len(), r.instruction)?;
             self.check_len(prompt.len(), 0)?;
-            let coarse: Vec<&Tensor> = window.iter().map(|f| &f.coarse).collect();
+            let coarse: Vec<&Tensor> = window.iter().map(|f| f.coarse()).collect();
             embeds.push(self.input_embeds(&prompt, &coarse, Some(&r.current.fine))?);
             prompts.push(prompt);
         }
@@ -431,6 +509,11 @@ impl TrackVla {
         let cond = h.narrow(1, l - 1, 1)?.squeeze(1)?;
         self.device.synchronize()?;
         let llm_ms = ms(t0);
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            return Err(Error::DeadlineExceeded {
+                stage: "after the LLM",
+            });
+        }
 
         let t1 = Instant::now();
         let noises = reqs
@@ -482,10 +565,10 @@ impl TrackVla {
     }
 
     /// Greedy answer to `question` over `frames` (all coarse, oldest first).
-    pub fn vqa(&self, frames: &[FrameTokens], question: &str) -> Result<VqaOutput> {
+    pub fn vqa<F: HistoryTokens>(&self, frames: &[F], question: &str) -> Result<VqaOutput> {
         let prompt = self.prompts.vqa(frames.len(), question)?;
         self.check_len(prompt.len(), self.config.max_new_tokens)?;
-        let coarse: Vec<&Tensor> = frames.iter().map(|f| &f.coarse).collect();
+        let coarse: Vec<&Tensor> = frames.iter().map(|f| f.coarse()).collect();
         let t0 = Instant::now();
         let input_embeds = self.input_embeds(&prompt, &coarse, None)?;
         let answer_ids = self
