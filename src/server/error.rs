@@ -91,7 +91,13 @@ impl From<Error> for ApiError {
                 "prompt_too_long",
                 format!("{msg}; shorten the instruction or question"),
             ),
-            Error::Invalid(_) => Self::bad_request("invalid_input", msg),
+            Error::TextTooLong { .. } => Self::bad_request("text_too_long", msg),
+            Error::Invalid(_) | Error::SpecialToken { .. } => {
+                Self::bad_request("invalid_input", msg)
+            }
+            Error::DeadlineExceeded { .. } => {
+                Self::new(StatusCode::SERVICE_UNAVAILABLE, "deadline_exceeded", msg).retry_after(1)
+            }
             Error::NoActionHead => Self::new(StatusCode::NOT_IMPLEMENTED, "cannot_track", msg),
             _ => Self::internal(msg),
         }
@@ -110,6 +116,12 @@ impl From<EngineError> for ApiError {
                 "shutting_down",
                 e.to_string(),
             ),
+            EngineError::DeadlineExceeded { .. } => Self::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "deadline_exceeded",
+                e.to_string(),
+            )
+            .retry_after(1),
             EngineError::Model(m) => m.into(),
             EngineError::Panicked(_) => Self::internal(e.to_string()),
         }
@@ -125,6 +137,12 @@ impl From<SessionError> for ApiError {
                 e.to_string(),
             )
             .retry_after(retry_after_s),
+            SessionError::Busy { .. } => Self::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "session_busy",
+                e.to_string(),
+            )
+            .retry_after(1),
         }
     }
 }

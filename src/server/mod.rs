@@ -125,9 +125,6 @@ impl AppState {
     pub fn engine(&self) -> &Engine {
         &self.inner.engine
     }
-    pub fn model(&self) -> &TrackVla {
-        self.inner.engine.model()
-    }
     pub fn sessions(&self) -> &SessionStore {
         &self.inner.sessions
     }

@@ -28,17 +28,25 @@ use crate::session::Session;
 
 use crate::elapsed_ms as ms;
 
-/// `GET /healthz`: liveness plus what is loaded.
-pub async fn healthz(State(state): State<AppState>) -> Json<serde_json::Value> {
-    let m = state.model();
-    Json(json!({
-        "status": "ok",
-        "can_track": m.can_track(),
-        "history_frames": m.config.history_frames,
-        "sessions": state.sessions().len(),
-        "queue_depth": state.engine().queue_depth(),
-        "uptime_s": state.uptime().as_secs(),
-    }))
+/// `GET /healthz`: liveness plus what is loaded; 503 "unhealthy" once an
+/// engine worker thread has died.
+pub async fn healthz(State(state): State<AppState>) -> (StatusCode, Json<serde_json::Value>) {
+    let m = state.engine().info();
+    let (code, status) = match state.engine().healthy() {
+        true => (StatusCode::OK, "ok"),
+        false => (StatusCode::SERVICE_UNAVAILABLE, "unhealthy"),
+    };
+    (
+        code,
+        Json(json!({
+            "status": status,
+            "can_track": m.can_track,
+            "history_frames": m.history_frames,
+            "sessions": state.sessions().len(),
+            "queue_depth": state.engine().queue_depth(),
+            "uptime_s": state.uptime().as_secs(),
+        })),
+    )
 }
 
 /// `GET /metrics`: Prometheus text format.
@@ -74,30 +82,21 @@ pub async fn method_not_allowed() -> ApiError {
     )
 }
 
-/// Which prompt a user text goes into.
-#[derive(Clone, Copy)]
-pub(crate) enum TextKind {
-    Instruction,
-    Question,
-}
+pub(crate) use crate::engine::TextKind;
 
-/// Validates an instruction or question before any frame is processed: not
-/// empty, no marker tokens, and it fits the context with a full history
-/// window (instruction) or one frame and the answer (question). A hopeless
-/// text is refused when the session is made or the request arrives, not after
-/// the vision tower has run.
+/// Validates an instruction or question before any frame is processed (see
+/// [`crate::engine::Engine::check_text`]: byte cap, not empty, no special
+/// tokens, fits the context). A hopeless text is refused when the session is
+/// made or the request arrives, not after the vision tower has run.
 pub(crate) async fn check_text(
     state: &AppState,
     text: String,
     kind: TextKind,
 ) -> Result<(), ApiError> {
-    let model = state.engine().model().clone();
-    tokio::task::spawn_blocking(move || match kind {
-        TextKind::Instruction => model.track_prompt_len(model.config.history_frames, &text),
-        TextKind::Question => model.vqa_prompt_len(1, &text),
-    })
-    .await
-    .map_err(|e| ApiError::internal(e.to_string()))??;
+    let engine = state.engine().clone();
+    tokio::task::spawn_blocking(move || engine.check_text(kind, &text))
+        .await
+        .map_err(|e| ApiError::internal(e.to_string()))??;
     Ok(())
 }
 
@@ -195,13 +194,7 @@ fn track_reply(
     m.observe_ms("llm", timing.llm);
     m.observe_ms("action", timing.action);
     m.observe_ms("total", timing.total);
-    let dt = state
-        .model()
-        .config
-        .action_head
-        .as_ref()
-        .map(|a| a.waypoint_dt)
-        .unwrap_or(0.0);
+    let dt = state.engine().info().waypoint_dt;
     TrackReply {
         session_id,
         frame_index,
@@ -243,7 +236,7 @@ pub(crate) async fn session_frame(
         .first()
         .cloned()
         .ok_or_else(|| ApiError::internal("the engine returned no frame tokens"))?;
-    st.push_frame(tokens, state.model().config.history_frames);
+    st.push_frame(tokens, state.engine().info().history_frames);
     let index = st.next_index;
     st.next_index += 1;
     st.last_frame = Some((frame, res.output.best.clone()));
@@ -313,13 +306,7 @@ pub async fn latest_frame_png(
             ),
         ));
     };
-    let camera_height = state
-        .model()
-        .config
-        .action_head
-        .as_ref()
-        .map(|a| a.camera_height)
-        .unwrap_or(0.4);
+    let camera_height = state.engine().info().camera_height;
     let limits = state.config().image_limits;
     let png = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
         let mut img = decode_image(&frame, limits)?;
@@ -451,7 +438,7 @@ pub async fn track_multipart(
     let start = Instant::now();
     // Only the current frame and the last `history_frames` before it reach the
     // model; older ones are not decoded or encoded.
-    let keep = state.engine().model().config.history_frames + 1;
+    let keep = state.engine().info().history_frames + 1;
     let mut frames = up.frames;
     let drop = frames.len().saturating_sub(keep);
     frames.drain(..drop);
