@@ -113,6 +113,17 @@ pub struct ServeArgs {
     /// once) before it is answered 429; 0 = no limit.
     #[arg(long, default_value_t = 10)]
     pub auth_failures_per_min: u32,
+    /// Frames of one session in flight at once (one running, the rest
+    /// waiting); one more gets 503 `session_busy`.
+    #[arg(long, default_value_t = 2)]
+    pub session_queue: usize,
+    /// Seconds a model job may take from submission; a job past it is
+    /// answered 503 `deadline_exceeded` (not run, or stopped between stages).
+    #[arg(long, default_value_t = 30)]
+    pub job_timeout_secs: u64,
+    /// Longest instruction or question in bytes (400 `text_too_long`).
+    #[arg(long, default_value_t = 1024)]
+    pub max_text_bytes: usize,
 }
 
 impl ServeArgs {
@@ -137,6 +148,9 @@ impl ServeArgs {
             ("--drain-timeout-secs", self.drain_timeout_secs),
             ("--ws-ping-secs", self.ws_ping_secs),
             ("--ws-idle-secs", self.ws_idle_secs),
+            ("--session-queue", self.session_queue as u64),
+            ("--job-timeout-secs", self.job_timeout_secs),
+            ("--max-text-bytes", self.max_text_bytes as u64),
         ] {
             anyhow::ensure!(v > 0, "{flag} must be at least 1");
         }
@@ -177,6 +191,7 @@ impl ServeArgs {
                 per_minute: self.auth_failures_per_min,
                 burst: self.auth_failures_per_min.max(1),
             },
+            max_queued_frames: self.session_queue,
             max_body_bytes: self.max_body_bytes,
             image_limits: ImageLimits {
                 max_side: self.max_image_side,
@@ -188,6 +203,8 @@ impl ServeArgs {
                 workers: self.workers,
                 queue_capacity: self.queue_capacity,
                 max_batch: self.max_batch,
+                job_timeout: secs(self.job_timeout_secs),
+                max_text_bytes: self.max_text_bytes,
                 ..EngineConfig::default()
             },
             ..ServerConfig::default()

@@ -15,35 +15,25 @@ use image::RgbImage;
 use super::error::ApiError;
 use super::AppState;
 use crate::elapsed_ms as ms;
+pub(crate) use crate::engine::TextKind;
 use crate::engine::{TrackJob, TrackResult};
 use crate::model::preprocess::{decode_image, resize_center_crop};
 use crate::protocol::{TimingMs, TrackReply};
 use crate::session::Session;
 
-/// Which prompt a user text goes into.
-#[derive(Clone, Copy)]
-pub(crate) enum TextKind {
-    Instruction,
-    Question,
-}
-
-/// Validates an instruction or question before any frame is processed: not
-/// empty, no marker tokens, and it fits the context with a full history
-/// window (instruction) or one frame and the answer (question). A hopeless
-/// text is refused when the session is made or the request arrives, not after
-/// the vision tower has run.
+/// Validates an instruction or question before any frame is processed (see
+/// [`crate::engine::Engine::check_text`]: byte cap, not empty, no special
+/// tokens, fits the context). A hopeless text is refused when the session is
+/// made or the request arrives, not after the vision tower has run.
 pub(crate) async fn check_text(
     state: &AppState,
     text: String,
     kind: TextKind,
 ) -> Result<(), ApiError> {
-    let model = state.engine().model().clone();
-    tokio::task::spawn_blocking(move || match kind {
-        TextKind::Instruction => model.track_prompt_len(model.config.history_frames, &text),
-        TextKind::Question => model.vqa_prompt_len(1, &text),
-    })
-    .await
-    .map_err(|e| ApiError::internal(e.to_string()))??;
+    let engine = state.engine().clone();
+    tokio::task::spawn_blocking(move || engine.check_text(kind, &text))
+        .await
+        .map_err(|e| ApiError::internal(e.to_string()))??;
     Ok(())
 }
 
@@ -58,7 +48,7 @@ pub(crate) async fn decode_frames(
     frames: Vec<Bytes>,
 ) -> Result<(Vec<RgbImage>, f64), ApiError> {
     let limits = state.config().image_limits;
-    let size = state.model().config.vision.image_size;
+    let size = state.engine().info().image_size;
     let t = Instant::now();
     let _permit = state
         .decode_gate()
@@ -111,13 +101,7 @@ pub(crate) fn track_reply(
     m.observe_ms("llm", timing.llm);
     m.observe_ms("action", timing.action);
     m.observe_ms("total", timing.total);
-    let dt = state
-        .model()
-        .config
-        .action_head
-        .as_ref()
-        .map(|a| a.waypoint_dt)
-        .unwrap_or(0.0);
+    let dt = state.engine().info().waypoint_dt;
     TrackReply {
         session_id,
         frame_index,
@@ -142,6 +126,7 @@ pub(crate) async fn session_frame(
 ) -> Result<TrackReply, ApiError> {
     let _active = session.activate();
     // Cheap refusals before waiting for the session or decoding anything.
+    let _queued = session.try_enqueue()?;
     state.check_queue_room()?;
     let mut st = session.state.lock().await;
     if session.is_removed() {
@@ -166,7 +151,7 @@ pub(crate) async fn session_frame(
         .first()
         .cloned()
         .ok_or_else(|| ApiError::internal("the engine returned no frame tokens"))?;
-    st.push_frame(tokens, state.model().config.history_frames);
+    st.push_frame(tokens, state.engine().info().history_frames);
     let index = st.next_index;
     st.next_index += 1;
     st.last_frame = Some((frame, res.output.best.clone()));

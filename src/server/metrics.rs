@@ -33,6 +33,10 @@ pub struct Metrics {
     pub refusals: IntCounterVec,
     /// `trackvla_connections`: open TCP connections.
     pub connections: IntGauge,
+    /// `trackvla_jobs_skipped_total{reason}`: model jobs not run because
+    /// their client had gone (`abandoned`) or their deadline had passed
+    /// (`deadline`).
+    pub jobs_skipped: IntCounterVec,
 }
 
 impl Metrics {
@@ -80,6 +84,17 @@ impl Metrics {
             &["code"],
         )?;
         let connections = IntGauge::new("trackvla_connections", "Open TCP connections")?;
+        let jobs_skipped = IntCounterVec::new(
+            Opts::new(
+                "trackvla_jobs_skipped_total",
+                "Model jobs not run: client gone (abandoned) or deadline passed (deadline)",
+            ),
+            &["reason"],
+        )?;
+        registry.register(Box::new(jobs_skipped.clone()))?;
+        for r in ["abandoned", "deadline"] {
+            let _ = jobs_skipped.with_label_values(&[r]);
+        }
         registry.register(Box::new(refusals.clone()))?;
         registry.register(Box::new(connections.clone()))?;
         registry.register(Box::new(requests.clone()))?;
@@ -104,7 +119,16 @@ impl Metrics {
             dropped_frames,
             refusals,
             connections,
+            jobs_skipped,
         })
+    }
+
+    /// Raises the skipped-job counters to the engine's totals.
+    pub fn set_jobs_skipped(&self, abandoned: u64, deadline: u64) {
+        for (reason, total) in [("abandoned", abandoned), ("deadline", deadline)] {
+            let c = self.jobs_skipped.with_label_values(&[reason]);
+            c.inc_by(total.saturating_sub(c.get()));
+        }
     }
 
     /// Counts one refusal with error `code`.

@@ -69,6 +69,9 @@ pub struct ServerConfig {
     pub session_ttl: Duration,
     /// Most live sessions; see [`crate::session`] for what happens at the cap.
     pub max_sessions: usize,
+    /// Frames of one session in flight at once (one running, the rest
+    /// waiting); one more is refused at once (503 `session_busy`).
+    pub max_queued_frames: usize,
     /// Most frames in one stateless `/v1/track` or `/v1/vqa` request.
     pub max_request_frames: usize,
     /// Open TCP connections; one more is answered 503 and closed.
@@ -104,6 +107,7 @@ impl Default for ServerConfig {
             max_decodes: std::thread::available_parallelism().map_or(2, |n| n.get()),
             session_ttl: Duration::from_secs(300),
             max_sessions: 64,
+            max_queued_frames: 2,
             max_request_frames: 64,
             max_connections: 256,
             header_timeout: Duration::from_secs(10),
@@ -165,7 +169,8 @@ impl AppState {
     pub fn new(model: Arc<TrackVla>, config: ServerConfig) -> anyhow::Result<Self> {
         let engine = Engine::start(model, config.engine)?;
         let metrics = Metrics::new()?;
-        let sessions = SessionStore::new(config.session_ttl, config.max_sessions);
+        let mut sessions = SessionStore::new(config.session_ttl, config.max_sessions);
+        sessions.max_queued_frames = config.max_queued_frames.max(1);
         let (shutdown_tx, _) = watch::channel(false);
         Ok(Self {
             inner: Arc::new(Shared {
@@ -188,9 +193,6 @@ impl AppState {
     }
     pub fn engine(&self) -> &Engine {
         &self.inner.engine
-    }
-    pub fn model(&self) -> &TrackVla {
-        self.inner.engine.model()
     }
     pub fn sessions(&self) -> &SessionStore {
         &self.inner.sessions

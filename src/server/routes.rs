@@ -23,21 +23,29 @@ use crate::engine::{TrackJob, VqaJob};
 use crate::model::preprocess::decode_image;
 use crate::model::Noise;
 use crate::protocol::{CreateSessionReply, CreateSessionRequest, TrackReply, VqaReply, VqaRequest};
-use crate::session::Session;
+use crate::session::{Session, SessionError};
 
 use crate::elapsed_ms as ms;
 
-/// `GET /healthz`: liveness plus what is loaded.
-pub async fn healthz(State(state): State<AppState>) -> Json<serde_json::Value> {
-    let m = state.model();
-    Json(json!({
-        "status": "ok",
-        "can_track": m.can_track(),
-        "history_frames": m.config.history_frames,
-        "sessions": state.sessions().len(),
-        "queue_depth": state.engine().queue_depth(),
-        "uptime_s": state.uptime().as_secs(),
-    }))
+/// `GET /healthz`: liveness plus what is loaded; 503 "unhealthy" once an
+/// engine worker thread has died.
+pub async fn healthz(State(state): State<AppState>) -> (StatusCode, Json<serde_json::Value>) {
+    let m = state.engine().info();
+    let (code, status) = match state.engine().healthy() {
+        true => (StatusCode::OK, "ok"),
+        false => (StatusCode::SERVICE_UNAVAILABLE, "unhealthy"),
+    };
+    (
+        code,
+        Json(json!({
+            "status": status,
+            "can_track": m.can_track,
+            "history_frames": m.history_frames,
+            "sessions": state.sessions().len(),
+            "queue_depth": state.engine().queue_depth(),
+            "uptime_s": state.uptime().as_secs(),
+        })),
+    )
 }
 
 /// `GET /metrics`: Prometheus text format.
@@ -46,6 +54,8 @@ pub async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError
     m.queue_depth.set(state.engine().queue_depth() as i64);
     m.jobs_running.set(state.engine().running() as i64);
     m.sessions.set(state.sessions().len() as i64);
+    let skipped = state.engine().skipped();
+    m.set_jobs_skipped(skipped.abandoned, skipped.deadline);
     let text = m.render().map_err(ApiError::internal)?;
     Ok((
         [(
@@ -100,7 +110,20 @@ pub async fn create_session(
     } else {
         Noise::Seed(req.seed.unwrap_or(0))
     };
-    let s = state.sessions().create(req.instruction, noise)?;
+    let s = state
+        .sessions()
+        .create(req.instruction, noise)
+        .map_err(|e| match e {
+            // Every session has a stream or a frame in flight: none can expire
+            // before a stream goes quiet (the idle timeout) and then idles a TTL.
+            SessionError::Full {
+                all_in_use: true, ..
+            } => {
+                let wait = state.config().ws_idle_timeout + state.config().session_ttl;
+                ApiError::from(e).with_retry_after(wait.as_secs_f64().ceil() as u64)
+            }
+            e => ApiError::from(e),
+        })?;
     tracing::info!(session = %s.id, "session created");
     Ok((
         StatusCode::CREATED,
@@ -189,13 +212,7 @@ pub async fn latest_frame_png(
             ),
         ));
     };
-    let camera_height = state
-        .model()
-        .config
-        .action_head
-        .as_ref()
-        .map(|a| a.camera_height)
-        .unwrap_or(0.4);
+    let camera_height = state.engine().info().camera_height;
     let limits = state.config().image_limits;
     let png = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
         let mut img = decode_image(&frame, limits)?;
@@ -328,7 +345,7 @@ pub async fn track_multipart(
     let start = Instant::now();
     // Only the current frame and the last `history_frames` before it reach the
     // model; older ones are not decoded or encoded.
-    let keep = state.engine().model().config.history_frames + 1;
+    let keep = state.engine().info().history_frames + 1;
     let mut frames = up.frames;
     let drop = frames.len().saturating_sub(keep);
     frames.drain(..drop);
