@@ -39,6 +39,25 @@ pub enum Error {
         min: u32,
         max: u32,
     },
+    #[error(
+        "image is {width}x{height} = {} pixels, more than the limit of {max_pixels}; \
+         send a smaller frame (640x480 is plenty: the model sees 224x224)",
+        u64::from(*.width) * u64::from(*.height)
+    )]
+    ImagePixels {
+        width: u32,
+        height: u32,
+        max_pixels: u64,
+    },
+    #[error(
+        "image is {width}x{height}, its long side over {max_aspect} times its short side; \
+         send a camera frame (4:3 or 16:9), not a strip"
+    )]
+    ImageAspect {
+        width: u32,
+        height: u32,
+        max_aspect: f64,
+    },
     #[error("prompt has {tokens} tokens, more than the context of {limit}")]
     PromptTooLong { tokens: usize, limit: usize },
     #[error("invalid input: {0}")]

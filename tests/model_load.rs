@@ -151,6 +151,7 @@ fn bad_images_are_errors() {
     let tiny = ImageLimits {
         min_side: 8,
         max_side: 64,
+        ..lim
     };
     assert!(matches!(
         decode_image(&jpg, tiny),

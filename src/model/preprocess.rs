@@ -14,11 +14,22 @@ use image::RgbImage;
 use crate::config::VisionConfig;
 use crate::error::{Error, Result};
 
-/// Limits on accepted frames, checked before any pixel is decoded.
+mod jpeg;
+
+/// Limits on accepted frames, all checked from the header before any pixel
+/// is decoded, so a frame's decoding time and memory are bounded by them.
 #[derive(Debug, Clone, Copy)]
 pub struct ImageLimits {
+    /// Shortest accepted side, px.
     pub min_side: u32,
+    /// Longest accepted side, px.
     pub max_side: u32,
+    /// Most pixels (width × height) per frame. Decoding needs a few bytes per
+    /// pixel (up to 8 for 16-bit RGBA PNG), so this bounds a frame's memory.
+    pub max_pixels: u64,
+    /// Largest long side / short side ratio. Cameras are 4:3 or 16:9; a
+    /// 4096×8 strip would only cost resampling time and hold no scene.
+    pub max_aspect: f64,
 }
 
 impl Default for ImageLimits {
@@ -26,53 +37,133 @@ impl Default for ImageLimits {
         Self {
             min_side: 8,
             max_side: 4096,
+            max_pixels: 4 * 1024 * 1024,
+            max_aspect: 4.0,
         }
     }
 }
 
-/// Decodes an encoded JPEG or PNG into RGB, rejecting sizes outside `limits`.
+impl ImageLimits {
+    /// Checks a `width`×`height` header against every limit: sides first
+    /// ([`Error::ImageSize`]), then the pixel budget ([`Error::ImagePixels`]),
+    /// then the aspect ratio ([`Error::ImageAspect`]).
+    pub fn check(&self, width: u32, height: u32) -> Result<()> {
+        let (w, h) = (width, height);
+        if w < self.min_side || h < self.min_side || w > self.max_side || h > self.max_side {
+            return Err(Error::ImageSize {
+                width: w,
+                height: h,
+                min: self.min_side,
+                max: self.max_side,
+            });
+        }
+        if u64::from(w) * u64::from(h) > self.max_pixels {
+            return Err(Error::ImagePixels {
+                width: w,
+                height: h,
+                max_pixels: self.max_pixels,
+            });
+        }
+        let (long, short) = (w.max(h), w.min(h));
+        // Written so that a NaN limit refuses rather than accepts.
+        if !(f64::from(long) <= f64::from(short) * self.max_aspect) {
+            return Err(Error::ImageAspect {
+                width: w,
+                height: h,
+                max_aspect: self.max_aspect,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Decodes an encoded JPEG or PNG into 8-bit RGB, refusing frames outside
+/// `limits` before decoding and malformed data while decoding.
+///
+/// - The header's size is checked with [`ImageLimits::check`] first; the
+///   decoder then runs under the image crate's [`image::Limits`] for exactly
+///   that size, so its allocations stay bounded by the pixel budget.
+/// - JPEG is checked strictly before it is decoded (see [`jpeg`]): marker
+///   structure, the entropy-coded data of every scan decoding to exactly the
+///   blocks the frame header declares, and an EOI marker closing the image.
+///   Bytes after EOI are ignored.
+/// - PNG: grey, grey+alpha, palette (with or without transparency) and
+///   low-bit-depth images are converted as Pillow's `.convert("RGB")` does
+///   (alpha dropped, grey replicated, palette looked up). 16-bit samples keep
+///   their high byte, which is what Pillow does for 16-bit RGB and RGBA (for
+///   16-bit grey Pillow clips to 255 instead; the high byte is kept here too).
+///   Truncated or corrupt data (bad CRC, short IDAT) is an error.
 pub fn decode_image(bytes: &[u8], limits: ImageLimits) -> Result<RgbImage> {
-    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .map_err(|e| Error::Image(e.to_string()))?;
-    match reader.format() {
-        Some(image::ImageFormat::Jpeg) | Some(image::ImageFormat::Png) => {}
-        Some(f) => {
+    let format = match image::guess_format(bytes) {
+        Ok(f @ (image::ImageFormat::Jpeg | image::ImageFormat::Png)) => f,
+        Ok(f) => {
             return Err(Error::Image(format!(
                 "unsupported format {f:?}; send JPEG or PNG"
             )))
         }
-        None => return Err(Error::Image("not a JPEG or PNG image".to_string())),
-    }
-    let (w, h) = reader
+        Err(_) => return Err(Error::Image("not a JPEG or PNG image".to_string())),
+    };
+    let reader = |limits: image::Limits| {
+        let mut r = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
+        r.limits(limits);
+        r
+    };
+    // The header alone: no pixel buffer yet, and sizes are judged by `check`.
+    let header_limits = {
+        let mut l = image::Limits::no_limits();
+        l.max_alloc = Some(HEADER_ALLOC);
+        l
+    };
+    let (w, h) = reader(header_limits)
         .into_dimensions()
         .map_err(|e| Error::Image(e.to_string()))?;
-    if w < limits.min_side || h < limits.min_side || w > limits.max_side || h > limits.max_side {
-        return Err(Error::ImageSize {
-            width: w,
-            height: h,
-            min: limits.min_side,
-            max: limits.max_side,
-        });
+    limits.check(w, h)?;
+    if format == image::ImageFormat::Jpeg {
+        jpeg::check_structure(bytes, w, h).map_err(Error::Image)?;
     }
-    if reader_is_jpeg(bytes) && !has_jpeg_end(bytes) {
-        return Err(Error::Image(
-            "truncated JPEG (no end-of-image marker)".to_string(),
-        ));
-    }
-    let img = image::load_from_memory(bytes).map_err(|e| Error::Image(e.to_string()))?;
-    Ok(img.to_rgb8())
+    let decode_limits = {
+        let mut l = image::Limits::default();
+        l.max_image_width = Some(w);
+        l.max_image_height = Some(h);
+        l.max_alloc = Some(u64::from(w) * u64::from(h) * MAX_BYTES_PER_PIXEL + HEADER_ALLOC);
+        l
+    };
+    let img = reader(decode_limits)
+        .decode()
+        .map_err(|e| Error::Image(e.to_string()))?;
+    Ok(to_rgb8(img))
 }
 
-fn reader_is_jpeg(bytes: &[u8]) -> bool {
-    bytes.starts_with(&[0xFF, 0xD8])
-}
+/// Decoder allocations beyond the pixel buffer (PNG text chunks, row
+/// buffers, zlib state), bytes.
+const HEADER_ALLOC: u64 = 8 << 20;
+/// The widest decoded pixel: 16-bit RGBA.
+const MAX_BYTES_PER_PIXEL: u64 = 8;
 
-/// A complete JPEG ends with the EOI marker (FF D9), possibly followed by padding.
-/// Decoders fill a truncated scan with grey instead of failing, so check it here.
-fn has_jpeg_end(bytes: &[u8]) -> bool {
-    let tail = &bytes[bytes.len().saturating_sub(1024)..];
-    tail.windows(2).any(|w| w == [0xFF, 0xD9])
+/// 8-bit images as `DynamicImage::into_rgb8` (alpha dropped, grey
+/// replicated, as Pillow's `.convert("RGB")`); 16-bit ones by their high byte.
+fn to_rgb8(img: image::DynamicImage) -> RgbImage {
+    use image::DynamicImage as D;
+    let (w, h) = (img.width(), img.height());
+    let hi = |v: u16| (v >> 8) as u8;
+    let from = |raw: Vec<u8>| RgbImage::from_raw(w, h, raw).unwrap_or_else(|| RgbImage::new(w, h));
+    match img {
+        D::ImageRgb16(b) => from(b.as_raw().iter().map(|&v| hi(v)).collect()),
+        D::ImageRgba16(b) => from(
+            b.as_raw()
+                .chunks_exact(4)
+                .flat_map(|p| [hi(p[0]), hi(p[1]), hi(p[2])])
+                .collect(),
+        ),
+        D::ImageLuma16(b) => from(b.as_raw().iter().flat_map(|&v| [hi(v); 3]).collect()),
+        D::ImageLumaA16(b) => from(
+            b.as_raw()
+                .chunks_exact(2)
+                .flat_map(|p| [hi(p[0]); 3])
+                .collect(),
+        ),
+        other => other.into_rgb8(),
+    }
 }
 
 const PRECISION_BITS: u32 = 32 - 8 - 2;
@@ -96,21 +187,24 @@ struct Coeffs {
     weights: Vec<i32>,
 }
 
-fn precompute_coeffs(in_size: usize, out_size: usize) -> Coeffs {
+/// Pillow's coefficients for outputs `first..first + count` of an
+/// `in_size` → `out_size` resize. Output `j`'s taps depend only on `j`,
+/// `in_size` and `out_size`, so any range equals that slice of the full set.
+fn precompute_coeffs(in_size: usize, out_size: usize, first: usize, count: usize) -> Coeffs {
     let scale = in_size as f64 / out_size as f64;
     let filterscale = scale.max(1.0);
     let support = 2.0 * filterscale;
     let ksize = support.ceil() as usize * 2 + 1;
-    let mut bounds = Vec::with_capacity(out_size);
-    let mut weights = vec![0i32; out_size * ksize];
+    let mut bounds = Vec::with_capacity(count);
+    let mut weights = vec![0i32; count * ksize];
     let mut k = vec![0f64; ksize];
-    for xx in 0..out_size {
+    for (i, xx) in (first..first + count).enumerate() {
         let center = (xx as f64 + 0.5) * scale;
         let ss = 1.0 / filterscale;
         // C `(int)` truncation toward zero, then clamping, as Pillow does.
         let xmin = ((center - support + 0.5) as i64).max(0) as usize;
         let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
-        let n = xmax.saturating_sub(xmin);
+        let n = xmax.saturating_sub(xmin).min(ksize);
         let mut ww = 0.0;
         for (x, kx) in k.iter_mut().enumerate().take(n) {
             let w = bicubic((x as f64 + xmin as f64 - center + 0.5) * ss);
@@ -120,7 +214,7 @@ fn precompute_coeffs(in_size: usize, out_size: usize) -> Coeffs {
         for x in 0..n {
             let v = if ww != 0.0 { k[x] / ww } else { k[x] };
             let f = v * (1u32 << PRECISION_BITS) as f64;
-            weights[xx * ksize + x] = if v < 0.0 {
+            weights[i * ksize + x] = if v < 0.0 {
                 (f - 0.5) as i32
             } else {
                 (f + 0.5) as i32
@@ -147,24 +241,52 @@ fn clip8(v: i32) -> u8 {
 
 /// Pillow-exact bicubic resize of an RGB image.
 pub fn resize_bicubic(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
+    resize_bicubic_window(img, out_w, out_h, 0, 0, out_w, out_h)
+}
+
+/// The `win_w`×`win_h` window at (`left`, `top`) of
+/// `resize_bicubic(img, out_w, out_h)`, bit for bit, computing only its pixels.
+///
+/// Pillow's two passes compute each output column (horizontal pass, into an
+/// 8-bit intermediate) and each output row (vertical pass) independently, so
+/// the horizontal pass runs only for the window's columns and only over the
+/// input rows the window's output rows read, and the vertical pass only for
+/// the window's rows. The work is O(window × filter support) whatever the
+/// frame's aspect ratio. A window reaching past the output is clipped to it.
+pub fn resize_bicubic_window(
+    img: &RgbImage,
+    out_w: usize,
+    out_h: usize,
+    left: usize,
+    top: usize,
+    win_w: usize,
+    win_h: usize,
+) -> RgbImage {
     let (in_w, in_h) = (img.width() as usize, img.height() as usize);
+    let (left, top) = (left.min(out_w), top.min(out_h));
+    let (win_w, win_h) = (win_w.min(out_w - left), win_h.min(out_h - top));
     let src = img.as_raw();
-    let horiz = precompute_coeffs(in_w, out_w);
-    let vert = precompute_coeffs(in_h, out_h);
     let need_h = out_w != in_w;
     let need_v = out_h != in_h;
+    let vert = need_v.then(|| precompute_coeffs(in_h, out_h, top, win_h));
 
-    // Horizontal pass over only the rows the vertical pass reads.
-    let (mut tmp, tmp_w, row0) = if need_h {
-        let first = vert.bounds.first().map(|b| b.0).unwrap_or(0);
-        let last = vert.bounds.last().map(|b| b.0 + b.1).unwrap_or(in_h);
-        let rows = last - first;
-        let mut out = vec![0u8; rows * out_w * 3];
+    // Input rows the vertical pass reads (the window's own rows without it).
+    let (row0, row1) = match &vert {
+        Some(v) => (
+            v.bounds.iter().map(|b| b.0).min().unwrap_or(0),
+            v.bounds.iter().map(|b| b.0 + b.1).max().unwrap_or(0),
+        ),
+        None => (top, top + win_h),
+    };
+    let rows = row1.saturating_sub(row0);
+    let mut tmp = vec![0u8; rows * win_w * 3];
+    if need_h {
+        let horiz = precompute_coeffs(in_w, out_w, left, win_w);
         for y in 0..rows {
-            let srow = &src[(y + first) * in_w * 3..(y + first + 1) * in_w * 3];
-            for xx in 0..out_w {
-                let (xmin, n) = horiz.bounds[xx];
-                let k = &horiz.weights[xx * horiz.ksize..xx * horiz.ksize + n];
+            let srow = &src[(y + row0) * in_w * 3..(y + row0 + 1) * in_w * 3];
+            for j in 0..win_w {
+                let (xmin, n) = horiz.bounds[j];
+                let k = &horiz.weights[j * horiz.ksize..j * horiz.ksize + n];
                 let mut acc = [1i32 << (PRECISION_BITS - 1); 3];
                 for (x, w) in k.iter().enumerate() {
                     let p = &srow[(x + xmin) * 3..(x + xmin) * 3 + 3];
@@ -173,39 +295,45 @@ pub fn resize_bicubic(img: &RgbImage, out_w: usize, out_h: usize) -> RgbImage {
                     }
                 }
                 for c in 0..3 {
-                    out[(y * out_w + xx) * 3 + c] = clip8(acc[c]);
+                    tmp[(y * win_w + j) * 3 + c] = clip8(acc[c]);
                 }
             }
         }
-        (out, out_w, first)
     } else {
-        (src.to_vec(), in_w, 0)
-    };
+        for y in 0..rows {
+            let s0 = ((y + row0) * in_w + left) * 3;
+            tmp[y * win_w * 3..(y + 1) * win_w * 3].copy_from_slice(&src[s0..s0 + win_w * 3]);
+        }
+    }
 
-    if need_v {
-        let mut out = vec![0u8; out_h * tmp_w * 3];
-        for yy in 0..out_h {
-            let (ymin, n) = vert.bounds[yy];
-            let ymin = ymin - row0;
-            let k = &vert.weights[yy * vert.ksize..yy * vert.ksize + n];
-            for xx in 0..tmp_w {
-                let mut acc = [1i32 << (PRECISION_BITS - 1); 3];
-                for (y, w) in k.iter().enumerate() {
-                    let p = &tmp[((y + ymin) * tmp_w + xx) * 3..((y + ymin) * tmp_w + xx) * 3 + 3];
+    let out = match &vert {
+        Some(vert) => {
+            let mut out = vec![0u8; win_h * win_w * 3];
+            for i in 0..win_h {
+                let (ymin, n) = vert.bounds[i];
+                let ymin = ymin - row0;
+                let k = &vert.weights[i * vert.ksize..i * vert.ksize + n];
+                for xx in 0..win_w {
+                    let mut acc = [1i32 << (PRECISION_BITS - 1); 3];
+                    for (y, w) in k.iter().enumerate() {
+                        let p =
+                            &tmp[((y + ymin) * win_w + xx) * 3..((y + ymin) * win_w + xx) * 3 + 3];
+                        for c in 0..3 {
+                            acc[c] += p[c] as i32 * w;
+                        }
+                    }
                     for c in 0..3 {
-                        acc[c] += p[c] as i32 * w;
+                        out[(i * win_w + xx) * 3 + c] = clip8(acc[c]);
                     }
                 }
-                for c in 0..3 {
-                    out[(yy * tmp_w + xx) * 3 + c] = clip8(acc[c]);
-                }
             }
+            out
         }
-        tmp = out;
-    }
+        None => tmp,
+    };
     // Both dimensions are known, so the buffer always has the right length.
-    RgbImage::from_raw(out_w as u32, out_h as u32, tmp)
-        .unwrap_or_else(|| RgbImage::new(out_w as u32, out_h as u32))
+    RgbImage::from_raw(win_w as u32, win_h as u32, out)
+        .unwrap_or_else(|| RgbImage::new(win_w as u32, win_h as u32))
 }
 
 /// Geometry of [`resize_center_crop`] for a `w`×`h` frame: the resized size
@@ -222,16 +350,15 @@ pub fn crop_geometry(w: usize, h: usize, size: usize) -> (usize, usize, usize, u
 }
 
 /// Short side → `size` (long side truncated, as torchvision), then the central `size`² crop.
+///
+/// Equal to resizing the whole frame with [`resize_bicubic`] and cropping, but
+/// only the crop's pixels are computed ([`resize_bicubic_window`]): a
+/// 4096×1024 frame costs about what a 224×224 crop of it needs, not a
+/// 896×224 resize.
 pub fn resize_center_crop(img: &RgbImage, size: usize) -> RgbImage {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let (nw, nh, left, top) = crop_geometry(w, h, size);
-    let resized = if (nw, nh) == (w, h) {
-        img.clone()
-    } else {
-        resize_bicubic(img, nw, nh)
-    };
-    image::imageops::crop_imm(&resized, left as u32, top as u32, size as u32, size as u32)
-        .to_image()
+    resize_bicubic_window(img, nw, nh, left, top, size, size)
 }
 
 /// The vision tower's input transform, from decoded RGB to normalised CHW.

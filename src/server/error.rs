@@ -87,6 +87,8 @@ impl From<Error> for ApiError {
                 Self::bad_request("bad_image", format!("{msg}; send one JPEG or PNG"))
             }
             Error::ImageSize { .. } => Self::bad_request("bad_image_size", msg),
+            Error::ImagePixels { .. } => Self::bad_request("image_too_many_pixels", msg),
+            Error::ImageAspect { .. } => Self::bad_request("image_aspect", msg),
             Error::PromptTooLong { .. } => Self::bad_request(
                 "prompt_too_long",
                 format!("{msg}; shorten the instruction or question"),
