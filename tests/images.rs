@@ -819,7 +819,9 @@ fn ordinary_jpegs_decode_as_before() {
         for e in entries.flatten() {
             let p = e.path();
             if p.is_dir() {
-                stack.push(p);
+                if !p.ends_with("refused") {
+                    stack.push(p);
+                }
             } else if p
                 .extension()
                 .is_some_and(|x| x.eq_ignore_ascii_case("jpg") || x.eq_ignore_ascii_case("jpeg"))
@@ -882,4 +884,19 @@ fn cut_progressive_and_restart_jpegs_are_refused() {
         }
     }
     assert!(restarts >= 3, "fixtures with restart markers: {restarts}");
+}
+
+/// 65 scans (jpegtran with a scan script: DC in two, then each AC
+/// coefficient alone) are one more than the limit, though libjpeg decodes it.
+#[test]
+fn jpeg_with_too_many_scans_is_refused() {
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/refused/65_scans.jpg");
+    let b = std::fs::read(p).unwrap();
+    assert!(lenient(&b).is_ok());
+    let r = decode_image(&b, ImageLimits::default());
+    let Err(Error::Image(msg)) = &r else {
+        panic!("{r:?}")
+    };
+    assert!(msg.contains("more than 64 scans"), "{msg}");
 }

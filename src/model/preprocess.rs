@@ -65,8 +65,12 @@ impl ImageLimits {
             });
         }
         let (long, short) = (w.max(h), w.min(h));
-        // Written so that a NaN limit refuses rather than accepts.
-        if !(f64::from(long) <= f64::from(short) * self.max_aspect) {
+        // A NaN limit compares as `None`: it refuses rather than accepts.
+        let within = f64::from(long).partial_cmp(&(f64::from(short) * self.max_aspect));
+        if !matches!(
+            within,
+            Some(std::cmp::Ordering::Less | std::cmp::Ordering::Equal)
+        ) {
             return Err(Error::ImageAspect {
                 width: w,
                 height: h,

@@ -17,7 +17,8 @@
 //!   error too, and so is an undefined Huffman table or an invalid code;
 //! - completeness: a sequential frame codes every component once; a
 //!   progressive one codes every coefficient of every component down to the
-//!   last bit (successive approximation ends at Al = 0).
+//!   last bit (successive approximation ends at Al = 0), in at most
+//!   [`MAX_SCANS`] scans.
 //!
 //! The cost is one pass over the entropy-coded data with table lookups, a
 //! small fraction of decoding, and memory of one `u64` per block for
@@ -36,6 +37,12 @@ pub(super) fn check_structure(data: &[u8], width: u32, height: u32) -> Result<()
     .run()
 }
 
+/// Most scans per image. Each scan costs a pass over its blocks, so a
+/// progressive file of many tiny refinement scans could otherwise cost
+/// hundreds of passes; encoders write about 10 (libjpeg's progressive
+/// default) and at most a few dozen.
+const MAX_SCANS: usize = 64;
+
 const SOI: u8 = 0xD8;
 const EOI: u8 = 0xD9;
 const SOS: u8 = 0xDA;
@@ -52,8 +59,9 @@ fn is_app(m: u8) -> bool {
     (0xE0..=0xEF).contains(&m)
 }
 
-/// Zig-zag order is irrelevant here: only coefficient positions 0..63 in
-/// scan order are tracked.
+/// A frame component: id, sampling factors, and its block grid when coded
+/// non-interleaved. Coefficients are tracked by their zig-zag index (the
+/// order scans code them in), never in natural order.
 #[derive(Clone, Copy)]
 struct Component {
     id: u8,
@@ -199,10 +207,9 @@ impl<'a> Bits<'a> {
                 }
                 self.acc <<= len;
                 self.nbits -= len;
-                let i = t.valptr[len as usize] + (code - t.mincode[len as usize]) as usize;
-                return t
-                    .values
-                    .get(i)
+                return usize::try_from(code - t.mincode[len as usize])
+                    .ok()
+                    .and_then(|o| t.values.get(t.valptr[len as usize] + o))
                     .copied()
                     .ok_or_else(|| "Huffman table lacks a symbol".to_string());
             }
@@ -324,6 +331,7 @@ impl<'a> Walker<'a> {
         let mut coded: Vec<usize> = Vec::new();
         let mut coef_bits: Vec<[i8; 64]> = Vec::new();
         let mut nonzero: Vec<Vec<u64>> = Vec::new();
+        let mut scans = 0;
         loop {
             let at = self.pos;
             let m = self.marker()?;
@@ -373,6 +381,10 @@ impl<'a> Walker<'a> {
                     let Some(f) = frame.as_ref() else {
                         return Err(format!("scan at byte {at} before any frame header"));
                     };
+                    scans += 1;
+                    if scans > MAX_SCANS {
+                        return Err(format!("JPEG has more than {MAX_SCANS} scans"));
+                    }
                     let body = self.segment()?;
                     let scan = parse_scan(body, f)?;
                     for &(ci, _, _) in &scan.comps {
