@@ -799,3 +799,109 @@ async fn a_full_server_of_streamed_sessions_says_how_long_to_wait() {
     );
     expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "session_limit").await;
 }
+
+/// A JPEG of `w`×`h` with real content, from the harness' frame pattern.
+fn big_jpeg(w: u32, h: u32) -> Vec<u8> {
+    encode(&frame_image(7, w, h), image::ImageFormat::Jpeg)
+}
+
+/// Offset of the first SOF0 marker's height field.
+fn sof_dims_at(jpeg: &[u8]) -> usize {
+    jpeg.windows(2)
+        .position(|w| w == [0xFF, 0xC0])
+        .expect("baseline SOF0")
+        + 5
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_frames_are_refused_and_never_enter_a_history() {
+    let s = Server::default().await;
+    let id = s.session(json!({ "instruction": INSTRUCTION })).await;
+    let first = s.good_frame(&id, jpeg(0)).await;
+    assert_eq!(first.frame_index, 0);
+    // 16-bit RGBA 4096²: compresses to little, refused from its header.
+    let huge = {
+        let img = image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_pixel(
+            4096,
+            4096,
+            image::Rgba([1000, 2000, 3000, 65535]),
+        );
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+        out.into_inner()
+    };
+    let t = Instant::now();
+    expect_error(
+        s.frame(&id, huge).await,
+        StatusCode::BAD_REQUEST,
+        "image_too_many_pixels",
+    )
+    .await;
+    assert!(
+        t.elapsed() < Duration::from_millis(500),
+        "{:?}",
+        t.elapsed()
+    );
+    // A strip: refused for its aspect before any resampling.
+    let strip = encode(&image::RgbImage::new(4096, 8), image::ImageFormat::Png);
+    expect_error(
+        s.frame(&id, strip).await,
+        StatusCode::BAD_REQUEST,
+        "image_aspect",
+    )
+    .await;
+    // A header that claims 1280×960 over a 640×480 scan.
+    let mut liar = big_jpeg(640, 480);
+    let at = sof_dims_at(&liar);
+    liar[at..at + 4].copy_from_slice(&[0x03, 0xC0, 0x05, 0x00]);
+    expect_error(
+        s.frame(&id, liar).await,
+        StatusCode::BAD_REQUEST,
+        "bad_image",
+    )
+    .await;
+    // Garbage with invalid markers inside the scan.
+    let mut junk = big_jpeg(640, 480);
+    let sos = junk.windows(2).position(|w| w == [0xFF, 0xDA]).unwrap() + 20;
+    for (k, b) in junk[sos..sos + 2048].iter_mut().enumerate() {
+        *b = if k % 97 == 0 {
+            0xFF
+        } else {
+            (k * 31 % 251) as u8
+        };
+    }
+    expect_error(
+        s.frame(&id, junk).await,
+        StatusCode::BAD_REQUEST,
+        "bad_image",
+    )
+    .await;
+    // Cut to a third, then an end-of-image marker appended.
+    let mut cut = big_jpeg(640, 480);
+    cut.truncate(cut.len() / 3);
+    cut.extend_from_slice(&[0xFF, 0xD9]);
+    expect_error(
+        s.frame(&id, cut).await,
+        StatusCode::BAD_REQUEST,
+        "bad_image",
+    )
+    .await;
+    // None of them counted: the next frame is index 1 and its history holds frame 0 only.
+    let next = s.good_frame(&id, jpeg(1)).await;
+    assert_eq!(next.frame_index, 1);
+    let clean = s.session(json!({ "instruction": INSTRUCTION })).await;
+    s.good_frame(&clean, jpeg(0)).await;
+    let same = s.good_frame(&clean, jpeg(1)).await;
+    for (a, b) in next.waypoints.iter().zip(&same.waypoints) {
+        for k in 0..3 {
+            assert!(
+                (a[k] - b[k]).abs() < 1e-5,
+                "{:?} vs {:?}",
+                next.waypoints,
+                same.waypoints
+            );
+        }
+    }
+    let m = s.metrics().await;
+    assert_eq!(refusals(&m, "bad_image"), 3.0, "{m}");
+}

@@ -73,6 +73,12 @@ pub struct ServeArgs {
     /// Largest accepted image side in pixels.
     #[arg(long, default_value_t = 4096)]
     pub max_image_side: u32,
+    /// Most pixels (width × height) in a frame, checked from its header.
+    #[arg(long, default_value_t = 4_194_304)]
+    pub max_image_pixels: u64,
+    /// Largest ratio of a frame's long side to its short side.
+    #[arg(long, default_value_t = 4.0)]
+    pub max_image_aspect: f64,
     /// Requests decoding frames at once (default: the number of cores).
     #[arg(long)]
     pub max_decodes: Option<usize>,
@@ -165,6 +171,15 @@ impl ServeArgs {
             k => k.clone(),
         };
         let limits = ImageLimits::default();
+        anyhow::ensure!(
+            self.max_image_pixels >= u64::from(limits.min_side).pow(2),
+            "--max-image-pixels must be at least {}",
+            u64::from(limits.min_side).pow(2)
+        );
+        anyhow::ensure!(
+            self.max_image_aspect >= 1.0,
+            "--max-image-aspect must be at least 1"
+        );
         let defaults = ServerConfig::default();
         anyhow::ensure!(
             self.max_image_side >= limits.min_side,
@@ -195,6 +210,8 @@ impl ServeArgs {
             max_body_bytes: self.max_body_bytes,
             image_limits: ImageLimits {
                 max_side: self.max_image_side,
+                max_pixels: self.max_image_pixels,
+                max_aspect: self.max_image_aspect,
                 ..limits
             },
             session_ttl: Duration::from_secs(self.session_ttl_secs),
