@@ -905,3 +905,4 @@ async fn hostile_frames_are_refused_and_never_enter_a_history() {
     let m = s.metrics().await;
     assert_eq!(refusals(&m, "bad_image"), 3.0, "{m}");
 }
+
