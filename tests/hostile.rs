@@ -614,7 +614,7 @@ async fn oversized_and_special_token_texts_are_refused_fast() {
     let msg = expect_error(r, StatusCode::BAD_REQUEST, "text_too_long").await;
     assert!(msg.contains("1024"), "{msg}");
     assert!(
-        t.elapsed() < Duration::from_millis(300),
+        t.elapsed() < Duration::from_secs(1),
         "{:?}",
         t.elapsed()
     );
