@@ -2,8 +2,10 @@
 //! fail authentication before it is answered 429 with a `Retry-After`.
 //!
 //! A bucket holds up to `burst` tokens and refills at `per_minute` tokens a
-//! minute. The map of buckets is pruned of full ones when it grows, so a scan
-//! from many addresses costs bounded memory.
+//! minute. IPv6 clients are keyed by their /64 (one host's addresses share a
+//! bucket). The map is bounded: above [`MAX_BUCKETS`] it is pruned of full
+//! buckets, then, if a scan from many addresses still fills it, of the
+//! fullest half, so memory stays bounded whatever the number of addresses.
 
 use std::collections::HashMap;
 use std::net::IpAddr;
@@ -18,8 +20,8 @@ pub struct Rate {
     pub burst: u32,
 }
 
-/// Buckets above this count are pruned of the full (idle) ones.
-const PRUNE_ABOVE: usize = 4096;
+/// Most buckets kept; above it the map is pruned down to half.
+pub const MAX_BUCKETS: usize = 8192;
 
 #[derive(Debug, Clone, Copy)]
 struct Bucket {
@@ -56,16 +58,32 @@ impl RateLimiter {
         Duration::from_secs_f64(((1.0 - tokens) / self.per_sec()).max(0.0))
     }
 
+    /// Drops full buckets, then the fullest until half the cap is left.
+    fn prune(&self, map: &mut HashMap<IpAddr, Bucket>, now: Instant) {
+        let full = self.rate.burst as f64;
+        map.retain(|_, b| self.refilled(*b, now).tokens < full);
+        if map.len() > MAX_BUCKETS / 2 {
+            let mut tokens: Vec<(f64, IpAddr)> = map
+                .iter()
+                .map(|(k, b)| (self.refilled(*b, now).tokens, *k))
+                .collect();
+            tokens.sort_by(|a, b| a.0.total_cmp(&b.0));
+            for (_, k) in &tokens[MAX_BUCKETS / 2..] {
+                map.remove(k);
+            }
+        }
+    }
+
     /// Takes one token for `key`; `Err(wait)` when none is left.
     pub fn take(&self, key: IpAddr) -> Result<(), Duration> {
         if self.rate.per_minute == 0 {
             return Ok(());
         }
+        let key = bucket_key(key);
         let now = Instant::now();
         let mut map = self.buckets.lock().unwrap_or_else(|e| e.into_inner());
-        if map.len() > PRUNE_ABOVE {
-            let full = self.rate.burst as f64;
-            map.retain(|_, b| self.refilled(*b, now).tokens < full);
+        if map.len() >= MAX_BUCKETS {
+            self.prune(&mut map, now);
         }
         let full = Bucket {
             tokens: self.rate.burst as f64,
@@ -94,8 +112,19 @@ impl RateLimiter {
         }
         let now = Instant::now();
         let map = self.buckets.lock().unwrap_or_else(|e| e.into_inner());
-        let b = self.refilled(*map.get(&key)?, now);
+        let b = self.refilled(*map.get(&bucket_key(key))?, now);
         (b.tokens < 1.0).then(|| self.wait(b.tokens))
+    }
+}
+
+/// The bucket of an address: itself for IPv4, its /64 for IPv6.
+fn bucket_key(ip: IpAddr) -> IpAddr {
+    match ip {
+        IpAddr::V4(_) => ip,
+        IpAddr::V6(v6) => {
+            let bits = u128::from(v6) & !((1u128 << 64) - 1);
+            IpAddr::V6(bits.into())
+        }
     }
 }
 
@@ -139,17 +168,43 @@ mod tests {
     }
 
     #[test]
-    fn many_addresses_are_pruned() {
+    fn a_scan_from_many_addresses_stays_bounded() {
+        // Slow refill: no bucket is full again during the test, so pruning
+        // must drop live ones too.
         let lim = RateLimiter::new(Rate {
-            per_minute: 60_000,
-            burst: 1,
+            per_minute: 1,
+            burst: 5,
         });
-        for i in 0..(PRUNE_ABOVE as u32 + 100) {
+        for i in 0..(3 * MAX_BUCKETS as u32) {
             let _ = lim.take(IpAddr::from(i.to_be_bytes()));
         }
-        std::thread::sleep(Duration::from_millis(5));
-        let _ = lim.take([1, 2, 3, 4].into());
         let n = lim.buckets.lock().map(|m| m.len()).unwrap_or(usize::MAX);
-        assert!(n < 10, "{n} buckets kept");
+        assert!(n <= MAX_BUCKETS, "{n} buckets kept");
+        // A client that used up its bucket is among the emptiest: kept.
+        let hot: IpAddr = [192, 168, 0, 1].into();
+        for _ in 0..5 {
+            let _ = lim.take(hot);
+        }
+        for i in 0..(2 * MAX_BUCKETS as u32) {
+            let _ = lim.take(IpAddr::from((i + 1_000_000).to_be_bytes()));
+        }
+        assert!(lim.exhausted(hot).is_some(), "an empty bucket was pruned");
+    }
+
+    #[test]
+    fn ipv6_hosts_share_their_slash_64() {
+        let lim = RateLimiter::new(Rate {
+            per_minute: 1,
+            burst: 2,
+        });
+        let a: IpAddr = "2001:db8:1:2::1".parse().unwrap_or(IpAddr::from([0u8; 16]));
+        let b: IpAddr = "2001:db8:1:2:ffff::9"
+            .parse()
+            .unwrap_or(IpAddr::from([0u8; 16]));
+        let other: IpAddr = "2001:db8:1:3::1".parse().unwrap_or(IpAddr::from([0u8; 16]));
+        assert!(lim.take(a).is_ok());
+        assert!(lim.take(b).is_ok());
+        assert!(lim.take(a).is_err(), "the /64 shares one bucket");
+        assert!(lim.take(other).is_ok());
     }
 }
