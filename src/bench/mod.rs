@@ -10,6 +10,16 @@
 //! Latency is measured per answered frame: the stream answers frames in
 //! order, and each reply's `dropped_frames` says how many sent frames were
 //! skipped before it, so the reply is matched to its frame's send time.
+//!
+//! `--soak` runs [`soak`] instead: the same robots for a long time with a
+//! mixed stream of hostile requests beside them ([`hostile`]), the server's
+//! memory sampled ([`rss`]), then optionally a phase over capacity.
+
+pub mod hostile;
+mod plot;
+pub mod rss;
+pub mod soak;
+mod step;
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -17,15 +27,17 @@ use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use hdrhistogram::Histogram;
-use image::{Rgb, RgbImage};
 use serde::{Deserialize, Serialize};
 use tokio_tungstenite::tungstenite::Message;
 
 use crate::client::{
-    compress, connect_stream, create_session, parse_stream_message, ws_base, ClientError,
-    CommandSink, ConnectError, FrameSource, PatternSource, SimRobot, StreamMessage,
+    compress, connect_stream, parse_stream_message, ws_base, ClientError, CommandSink,
+    ConnectError, FrameSource, PatternSource, SimRobot, StreamMessage,
 };
+use crate::protocol::{CreateSessionReply, CreateSessionRequest};
 use crate::sim::Task;
+pub use plot::plot_latency;
+pub use step::{time_track_step, StepMedians};
 
 /// Flags of `trackvla bench`.
 #[derive(clap::Args, Debug, Clone)]
@@ -34,15 +46,15 @@ pub struct BenchArgs {
     pub server: String,
     #[arg(long, env = "TRACKVLA_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
-    /// Robots emulated at once.
-    #[arg(long, default_value_t = 1)]
-    pub sessions: usize,
-    /// Frames per second each robot sends.
-    #[arg(long, default_value_t = 10.0)]
-    pub fps: f64,
-    /// Seconds of sending.
-    #[arg(long, default_value_t = 10.0)]
-    pub duration: f64,
+    /// Robots emulated at once [default: 1; with --soak 8].
+    #[arg(long)]
+    pub sessions: Option<usize>,
+    /// Frames per second each robot sends [default: 10; with --soak 3].
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// Seconds of sending [default: 10; with --soak 600].
+    #[arg(long)]
+    pub duration: Option<f64>,
     #[arg(long, default_value = "Follow the person")]
     pub instruction: String,
     #[arg(long, default_value_t = 640)]
@@ -63,6 +75,8 @@ pub struct BenchArgs {
     /// Draw latency over time into this PNG.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    #[command(flatten)]
+    pub soak: soak::SoakArgs,
 }
 
 /// Settings of [`run_bench`].
@@ -117,8 +131,15 @@ pub struct SessionStats {
     pub latency_ms: Latency,
     /// Frames the server skipped because a newer one arrived first.
     pub dropped_frames: u64,
-    /// Error replies and failed sends/connections.
+    /// Error replies and failed sends/connections, refusals excepted.
     pub errors: u64,
+    /// Refusals for want of capacity (503: `queue_full`, `session_limit`,
+    /// `shutting_down`), on the stream or at session creation.
+    #[serde(default)]
+    pub refused: u64,
+    /// 429 answers to session creation, waited out and retried.
+    #[serde(default)]
+    pub rate_limited: u64,
     /// Frames sent but neither answered nor dropped when the run ended.
     pub unanswered: u64,
 }
@@ -134,6 +155,12 @@ pub struct BenchReport {
     pub latency_ms: Latency,
     pub dropped_frames: u64,
     pub errors: u64,
+    /// 503 refusals (see [`SessionStats::refused`]).
+    #[serde(default)]
+    pub refused: u64,
+    /// Retried 429 answers to session creation.
+    #[serde(default)]
+    pub rate_limited: u64,
     /// Mean server-side stage times of the replies (`timing_ms`).
     pub server_ms: crate::protocol::TimingMs,
     pub per_session: Vec<SessionStats>,
@@ -188,6 +215,81 @@ fn histogram() -> Result<Histogram<u64>, ClientError> {
         .map_err(|e| ClientError::Frame(format!("histogram: {e}")))
 }
 
+/// Error codes that refuse work for want of capacity (503) rather than
+/// report a fault: counted apart from errors.
+pub const REFUSAL_CODES: [&str; 3] = ["queue_full", "session_limit", "shutting_down"];
+
+/// How long a robot keeps retrying a rate-limited session creation.
+const CREATE_PATIENCE: Duration = Duration::from_secs(120);
+
+/// `POST /v1/sessions` for robot `seed`, waiting out 429 (the per-address
+/// creation rate: many robots behind one address) as `Retry-After` says.
+/// A 503 is counted as refused, anything else as an error; both give `None`.
+async fn open_session(
+    http: &reqwest::Client,
+    cfg: &BenchConfig,
+    seed: u64,
+    stats: &mut SessionStats,
+) -> Option<String> {
+    let url = format!("{}/v1/sessions", cfg.server.trim_end_matches('/'));
+    let until = Instant::now() + CREATE_PATIENCE;
+    loop {
+        let mut req = http.post(&url).json(&CreateSessionRequest {
+            instruction: cfg.instruction.clone(),
+            seed: Some(seed),
+            zero_noise: false,
+        });
+        if let Some(k) = &cfg.api_key {
+            req = req.bearer_auth(k);
+        }
+        let resp = match req.send().await {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::warn!(error = %e, robot = seed, "cannot create a session");
+                stats.errors += 1;
+                return None;
+            }
+        };
+        let status = resp.status().as_u16();
+        let wait = resp
+            .headers()
+            .get("retry-after")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.trim().parse::<u64>().ok())
+            .unwrap_or(1);
+        let body = resp.bytes().await.unwrap_or_default();
+        match status {
+            201 => match serde_json::from_slice::<CreateSessionReply>(&body) {
+                Ok(r) => return Some(r.session_id),
+                Err(e) => {
+                    tracing::warn!(error = %e, robot = seed, "unreadable session reply");
+                    stats.errors += 1;
+                    return None;
+                }
+            },
+            429 if Instant::now() < until => {
+                stats.rate_limited += 1;
+                tracing::debug!(robot = seed, wait, "session creation rate-limited; waiting");
+                tokio::time::sleep(Duration::from_secs(wait.clamp(1, 10))).await;
+            }
+            503 => {
+                stats.refused += 1;
+                return None;
+            }
+            _ => {
+                tracing::warn!(
+                    status,
+                    body = %String::from_utf8_lossy(&body),
+                    robot = seed,
+                    "cannot create a session"
+                );
+                stats.errors += 1;
+                return None;
+            }
+        }
+    }
+}
+
 struct Robot {
     stats: SessionStats,
     hist: Histogram<u64>,
@@ -211,13 +313,9 @@ async fn one_robot(cfg: &BenchConfig, k: usize, start: Instant, hist: Histogram<
             return r;
         }
     };
-    let id = match create_session(&http, &cfg.server, key, &cfg.instruction, Some(k as u64)).await {
-        Ok(id) => id,
-        Err(e) => {
-            tracing::warn!(error = %e, robot = k, "cannot create a session");
-            r.stats.errors += 1;
-            return r;
-        }
+    let id = match open_session(&http, cfg, k as u64, &mut r.stats).await {
+        Some(id) => id,
+        None => return r,
     };
     r.stats.session_id = id.clone();
     let mut ws = match connect_stream(&base, &id, key).await {
@@ -297,8 +395,12 @@ async fn one_robot(cfg: &BenchConfig, k: usize, start: Instant, hist: Histogram<
                         m.total += (t.total - m.total) / timing_n;
                     }
                     Ok(StreamMessage::Error(e)) => {
-                        tracing::warn!(code = %e.error.code, robot = k, "error reply");
-                        r.stats.errors += 1;
+                        if REFUSAL_CODES.contains(&e.error.code.as_str()) {
+                            r.stats.refused += 1;
+                        } else {
+                            tracing::warn!(code = %e.error.code, robot = k, "error reply");
+                            r.stats.errors += 1;
+                        }
                         let dropped = e.dropped_frames.unwrap_or(0);
                         r.stats.dropped_frames += dropped;
                         for _ in 0..=dropped {
@@ -313,13 +415,14 @@ async fn one_robot(cfg: &BenchConfig, k: usize, start: Instant, hist: Histogram<
     }
     r.stats.unanswered = inflight.len() as u64;
     let _ = ws.close(None).await;
-    let _ = http
-        .delete(format!(
-            "{}/v1/sessions/{id}",
-            cfg.server.trim_end_matches('/')
-        ))
-        .send()
-        .await;
+    let mut del = http.delete(format!(
+        "{}/v1/sessions/{id}",
+        cfg.server.trim_end_matches('/')
+    ));
+    if let Some(k) = key {
+        del = del.bearer_auth(k);
+    }
+    let _ = del.send().await;
     r.stats.fps = r.stats.replies as f64 / cfg.duration.as_secs_f64().max(1e-9);
     r.stats.latency_ms = Latency::of(&r.hist);
     r
@@ -353,6 +456,8 @@ pub async fn run_bench(cfg: BenchConfig) -> Result<BenchReport, ClientError> {
         let _ = all.add(&r.hist);
         rep.dropped_frames += r.stats.dropped_frames;
         rep.errors += r.stats.errors;
+        rep.refused += r.stats.refused;
+        rep.rate_limited += r.stats.rate_limited;
         let w = r.stats.replies as f64;
         if w > 0.0 {
             let m = &mut rep.server_ms;
@@ -404,111 +509,15 @@ pub fn format_report(rep: &BenchReport) -> String {
     s
 }
 
-/// 3×5 bitmap digits (and `.`), one row per 3 bits, for axis labels.
-fn glyph(c: char) -> Option<[u8; 5]> {
-    Some(match c {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '.' => [0, 0, 0, 0, 2],
-        _ => return None,
-    })
-}
-
-fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, scale: i64, c: Rgb<u8>) {
-    for (n, ch) in s.chars().enumerate() {
-        let Some(g) = glyph(ch) else { continue };
-        for (row, bits) in g.iter().enumerate() {
-            for col in 0..3 {
-                if bits & (4 >> col) != 0 {
-                    for dy in 0..scale {
-                        for dx in 0..scale {
-                            put(
-                                img,
-                                x + (n as i64 * 4 + col) * scale + dx,
-                                y + row as i64 * scale + dy,
-                                c,
-                            );
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
-    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
-        img.put_pixel(x as u32, y as u32, c);
-    }
-}
-
-/// Latency (ms, y) over time (s, x), one colour per session, with the
-/// overall p50 (green) and p99 (red) as horizontal lines and labelled ticks.
-pub fn plot_latency(rep: &BenchReport) -> RgbImage {
-    let (w, h) = (900i64, 500i64);
-    let (l, r, t, b) = (60i64, 20i64, 20i64, 40i64);
-    let mut img = RgbImage::from_pixel(w as u32, h as u32, Rgb([255, 255, 255]));
-    let tmax = rep
-        .samples
-        .iter()
-        .map(|s| s.0)
-        .fold(rep.duration_s, f64::max)
-        .max(1e-3);
-    let lmax = (rep.latency_ms.max * 1.1).max(1.0);
-    let px = |ts: f64| l + ((ts / tmax) * (w - l - r) as f64) as i64;
-    let py = |ms: f64| h - b - ((ms / lmax) * (h - t - b) as f64) as i64;
-    let grey = Rgb([200, 200, 200]);
-    let black = Rgb([0, 0, 0]);
-    for i in 0..=5 {
-        let ms = lmax * i as f64 / 5.0;
-        let y = py(ms);
-        for x in l..(w - r) {
-            put(&mut img, x, y, grey);
-        }
-        text(&mut img, 4, y - 5, &format!("{ms:.0}"), 2, black);
-        let ts = tmax * i as f64 / 5.0;
-        let x = px(ts);
-        for y in t..(h - b) {
-            put(&mut img, x, y, grey);
-        }
-        text(&mut img, x - 8, h - b + 8, &format!("{ts:.1}"), 2, black);
-    }
-    for (ms, c) in [
-        (rep.latency_ms.p50, Rgb([0, 160, 0])),
-        (rep.latency_ms.p99, Rgb([220, 0, 0])),
-    ] {
-        let y = py(ms);
-        for x in l..(w - r) {
-            put(&mut img, x, y, c);
-        }
-    }
-    for &(ts, ms, k) in &rep.samples {
-        let hue = ((k as f32 * 0.618_034) % 1.0) * 360.0;
-        let [cr, cg, cb] = crate::sim::world::hsv_to_rgb(hue, 0.8, 0.8);
-        let c = Rgb([(cr * 255.0) as u8, (cg * 255.0) as u8, (cb * 255.0) as u8]);
-        let (x, y) = (px(ts), py(ms));
-        for dy in -1..=1 {
-            for dx in -1..=1 {
-                put(&mut img, x + dx, y + dy, c);
-            }
-        }
-    }
-    img
-}
-
-/// `trackvla bench`.
+/// `trackvla bench` (and `--soak`, see [`soak`]).
 pub fn bench_main(args: BenchArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.sessions > 0, "--sessions must be at least 1");
+    let soak = args.soak.soak;
+    let sessions = args.sessions.unwrap_or(if soak { 8 } else { 1 });
+    let fps = args.fps.unwrap_or(if soak { 3.0 } else { 10.0 });
+    let duration = args.duration.unwrap_or(if soak { 600.0 } else { 10.0 });
+    anyhow::ensure!(sessions > 0, "--sessions must be at least 1");
     anyhow::ensure!(
-        args.fps > 0.0 && args.duration > 0.0,
+        fps > 0.0 && duration > 0.0,
         "--fps and --duration must be > 0"
     );
     let t = Instant::now();
@@ -528,13 +537,16 @@ pub fn bench_main(args: BenchArgs) -> anyhow::Result<()> {
     let cfg = BenchConfig {
         server: args.server.clone(),
         api_key: args.api_key.clone(),
-        sessions: args.sessions,
-        fps: args.fps,
-        duration: Duration::from_secs_f64(args.duration),
+        sessions,
+        fps,
+        duration: Duration::from_secs_f64(duration),
         instruction: args.instruction.clone(),
         frames,
         drain: Duration::from_secs(10),
     };
+    if soak {
+        return soak::soak_main(cfg, &args.soak, args.json);
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -552,76 +564,4 @@ pub fn bench_main(args: BenchArgs) -> anyhow::Result<()> {
         eprintln!("wrote {}", p.display());
     }
     Ok(())
-}
-
-/// Median per-stage wall times of one tracking step, milliseconds.
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
-pub struct StepMedians {
-    pub repeat: usize,
-    /// Decode of the current frame's file bytes + preprocessing.
-    pub preprocess: f64,
-    /// Vision tower + pooling of the current frame.
-    pub vision: f64,
-    /// Prompt, projector, embeddings and LLM prefill.
-    pub llm: f64,
-    /// Action head (DDIM steps) and best-anchor selection.
-    pub action: f64,
-    pub total: f64,
-    pub threads: Option<usize>,
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    match v.len() {
-        0 => 0.0,
-        n if n % 2 == 1 => v[n / 2],
-        n => 0.5 * (v[n / 2 - 1] + v[n / 2]),
-    }
-}
-
-/// Times the tracking step of `trackvla track --repeat N` without process
-/// start or loading: `repeat` times, decode + preprocess `current` (file
-/// bytes), encode it, and run [`crate::model::TrackVla::track`] over
-/// `history`; returns the median of each stage. Used by
-/// `tools/compare_pytorch.py` to compare with PyTorch on the same machine.
-pub fn time_track_step(
-    model: &crate::model::TrackVla,
-    history: &[crate::model::FrameTokens],
-    current: &[u8],
-    instruction: &str,
-    noise: &crate::model::Noise,
-    repeat: usize,
-) -> crate::Result<StepMedians> {
-    use crate::model::preprocess::{decode_image, ImageLimits};
-    let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
-    let (mut pre, mut vis, mut llm, mut act, mut tot) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for _ in 0..repeat {
-        let t0 = Instant::now();
-        let img = decode_image(current, ImageLimits::default())?;
-        let px = model.preprocess(std::slice::from_ref(&img))?;
-        pre.push(ms(t0));
-        let t1 = Instant::now();
-        let cur = model
-            .encode_pixels(px)?
-            .frames()?
-            .pop()
-            .ok_or_else(|| crate::Error::Invalid("no frame".into()))?;
-        vis.push(ms(t1));
-        let out = model.track(history, &cur, instruction, noise)?;
-        llm.push(out.times.llm_ms);
-        act.push(out.times.action_ms);
-        tot.push(ms(t0));
-    }
-    Ok(StepMedians {
-        repeat,
-        preprocess: median(&mut pre),
-        vision: median(&mut vis),
-        llm: median(&mut llm),
-        action: median(&mut act),
-        total: median(&mut tot),
-        threads: std::env::var("RAYON_NUM_THREADS")
-            .ok()
-            .and_then(|v| v.parse().ok()),
-    })
 }
