@@ -225,7 +225,7 @@ pub async fn run_soak(cfg: SoakConfig) -> Result<SoakReport, SoakError> {
     if cfg.good.frames.is_empty() {
         return Err(SoakError::Config("no frames to send".into()));
     }
-    if !(cfg.hostile_per_sec > 0.0) {
+    if cfg.hostile_per_sec.is_nan() || cfg.hostile_per_sec <= 0.0 {
         return Err(SoakError::Config("--hostile-per-sec must be > 0".into()));
     }
     let t = Instant::now();
@@ -455,45 +455,6 @@ pub fn format_soak_report(r: &SoakReport) -> String {
     s
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::bench::hostile::AttackStats;
-
-    #[test]
-    fn the_verdict_fails_on_errors_and_unexpected_answers() {
-        let mut r = SoakReport::default();
-        r.judge();
-        assert!(r.passed, "{:?}", r.failures);
-        r.hostile.unexpected = 2;
-        r.hostile.per_kind.push(AttackStats {
-            kind: "foreign_origin".into(),
-            unexpected: 2,
-            ..Default::default()
-        });
-        r.good.errors = 1;
-        r.judge();
-        assert!(!r.passed);
-        assert_eq!(r.failures.len(), 2, "{:?}", r.failures);
-        assert!(r.failures[1].contains("foreign_origin ×2"));
-        assert!(format_soak_report(&r).contains("verdict: FAIL"));
-        // Drops and 503s of the overload phase are not errors.
-        let mut r = SoakReport {
-            overload: Some(OverloadReport {
-                traffic: GoodSummary {
-                    dropped_frames: 40,
-                    refused: 3,
-                    ..Default::default()
-                },
-                ..Default::default()
-            }),
-            ..Default::default()
-        };
-        r.judge();
-        assert!(r.passed);
-    }
-}
-
 /// `trackvla bench --soak` with the frames ready: runs, prints, and fails
 /// (non-zero exit) when the verdict does.
 pub fn soak_main(good: BenchConfig, args: &SoakArgs, json: bool) -> anyhow::Result<()> {
@@ -532,4 +493,43 @@ pub fn soak_main(good: BenchConfig, args: &SoakArgs, json: bool) -> anyhow::Resu
     }
     anyhow::ensure!(rep.passed, "soak failed: {}", rep.failures.join("; "));
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bench::hostile::AttackStats;
+
+    #[test]
+    fn the_verdict_fails_on_errors_and_unexpected_answers() {
+        let mut r = SoakReport::default();
+        r.judge();
+        assert!(r.passed, "{:?}", r.failures);
+        r.hostile.unexpected = 2;
+        r.hostile.per_kind.push(AttackStats {
+            kind: "foreign_origin".into(),
+            unexpected: 2,
+            ..Default::default()
+        });
+        r.good.errors = 1;
+        r.judge();
+        assert!(!r.passed);
+        assert_eq!(r.failures.len(), 2, "{:?}", r.failures);
+        assert!(r.failures[1].contains("foreign_origin ×2"));
+        assert!(format_soak_report(&r).contains("verdict: FAIL"));
+        // Drops and 503s of the overload phase are not errors.
+        let mut r = SoakReport {
+            overload: Some(OverloadReport {
+                traffic: GoodSummary {
+                    dropped_frames: 40,
+                    refused: 3,
+                    ..Default::default()
+                },
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        r.judge();
+        assert!(r.passed);
+    }
 }
