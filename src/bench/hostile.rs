@@ -34,14 +34,20 @@ pub const OVERSIZED_BYTES: u64 = 9 * 1024 * 1024;
 pub const LONG_INSTRUCTION_BYTES: usize = 100 * 1024;
 /// The limit on any one attack; an attack still unanswered then has failed.
 const ATTACK_LIMIT: Duration = Duration::from_secs(60);
-/// A flood message the server cannot take within this long means it has
-/// stopped reading (it closes the stream next).
-const FLOOD_STALL: Duration = Duration::from_secs(2);
-/// After the flood, how long the server has to send its close frame.
+/// A flood message the server does not take within this long means it may
+/// have stopped reading: the flood reads for its close frame. Short, because
+/// the server gives its close frame about a second to get through to a
+/// client that does not read.
+const FLOOD_STALL: Duration = Duration::from_millis(300);
+/// While reading for the close, this long without a message means the
+/// stall was only a slow server: the flood goes on.
+const FLOOD_QUIET: Duration = Duration::from_millis(1000);
+/// After the flood is capped, how long the server has to send its close frame.
 const FLOOD_CLOSE_LIMIT: Duration = Duration::from_secs(30);
-/// Receive buffer of the flood's socket: small, so the server's unread
-/// replies back up after a few hundred messages, not a few hundred thousand.
-const FLOOD_RECV_BUFFER: u32 = 4096;
+/// Socket buffers of the flood: small, so the server's unread replies back
+/// up after a few hundred messages rather than a few hundred thousand, and
+/// the flood stalls soon after the server stops reading.
+const FLOOD_SOCKET_BUFFER: u32 = 4096;
 
 /// One kind of bad request.
 #[derive(
@@ -502,7 +508,8 @@ async fn ws_flood(t: &Target) -> Outcome {
         tokio::net::TcpSocket::new_v6()
     };
     let tcp = match socket.and_then(|s| {
-        s.set_recv_buffer_size(FLOOD_RECV_BUFFER)?;
+        s.set_recv_buffer_size(FLOOD_SOCKET_BUFFER)?;
+        s.set_send_buffer_size(FLOOD_SOCKET_BUFFER)?;
         Ok(s)
     }) {
         Ok(s) => match s.connect(addr).await {
@@ -533,29 +540,44 @@ async fn ws_flood(t: &Target) -> Outcome {
         Err(e) => return Outcome::Failed(format!("upgrade: {e}")),
     };
     let mut sent = 0u64;
-    while sent < t.flood_max {
-        match tokio::time::timeout(FLOOD_STALL, ws.send(Message::Text("x".into()))).await {
-            Ok(Ok(())) => sent += 1,
-            _ => break,
-        }
-    }
-    let start = Instant::now();
-    let closed = tokio::time::timeout(FLOOD_CLOSE_LIMIT, async {
-        while let Some(m) = ws.next().await {
-            match m {
-                Ok(Message::Close(f)) => return f.map(|f| u16::from(f.code)),
-                Ok(_) => {}
-                Err(_) => return None,
+    loop {
+        let mut stalled = false;
+        while sent < t.flood_max {
+            match tokio::time::timeout(FLOOD_STALL, ws.send(Message::Text("x".into()))).await {
+                Ok(Ok(())) => sent += 1,
+                Ok(Err(_)) => break,
+                Err(_) => {
+                    stalled = true;
+                    break;
+                }
             }
         }
-        None
-    })
-    .await;
-    match closed {
-        Ok(code) => Outcome::WsClosed { code, sent },
-        Err(_) => Outcome::Open {
-            after: start.elapsed(),
-        },
+        // Read what the server sent: its close frame ends the attack; a quiet
+        // stream after a stall means the server was only slow, so flood on.
+        let quiet = if stalled && sent < t.flood_max {
+            FLOOD_QUIET
+        } else {
+            FLOOD_CLOSE_LIMIT
+        };
+        let start = Instant::now();
+        loop {
+            match tokio::time::timeout(quiet, ws.next()).await {
+                Ok(Some(Ok(Message::Close(f)))) => {
+                    return Outcome::WsClosed {
+                        code: f.map(|f| u16::from(f.code)),
+                        sent,
+                    }
+                }
+                Ok(Some(Ok(_))) => {}
+                Ok(Some(Err(_))) | Ok(None) => return Outcome::WsClosed { code: None, sent },
+                Err(_) if quiet == FLOOD_QUIET => break,
+                Err(_) => {
+                    return Outcome::Open {
+                        after: start.elapsed(),
+                    }
+                }
+            }
+        }
     }
 }
 
