@@ -15,6 +15,7 @@
 //! mixed stream of hostile requests beside them ([`hostile`]), the server's
 //! memory sampled ([`rss`]), then optionally a phase over capacity.
 
+mod attacks;
 pub mod hostile;
 mod plot;
 pub mod rss;
