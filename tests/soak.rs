@@ -4,10 +4,8 @@
 
 use std::time::Duration;
 
-use trackvla::bench::hostile::AttackKind;
 use trackvla::bench::soak::{format_soak_report, run_soak, SoakConfig, SoakReport};
 use trackvla::bench::{make_frames, BenchConfig};
-use trackvla::model::preprocess::ImageLimits;
 use trackvla::server::ServerConfig;
 
 mod harness;
@@ -32,24 +30,16 @@ fn soak_config(s: &Server, sessions: usize, secs: f64, hostile_per_sec: f64) -> 
         overload: None,
         flood_max: 50_000,
         max_half_open: 3,
-        // This branch's marker check does not cover the tokenizer's control
-        // tokens: `</s>` in an instruction is accepted (201). Left out until
-        // the check covers them, so these tests judge the other limits.
-        skip: vec![AttackKind::MarkerInstruction],
+        skip: Vec::new(),
         progress_every: Duration::from_secs(2),
     }
 }
 
-/// Short timeouts, and image sides capped at 2048 so the 4096×8 and
-/// 4096×4096 PNGs are refused before their pixels are decoded.
+/// Short timeouts; the default limits otherwise.
 fn strict() -> ServerConfig {
     ServerConfig {
         header_timeout: Duration::from_millis(500),
         body_timeout: Duration::from_millis(500),
-        image_limits: ImageLimits {
-            max_side: 2048,
-            ..Default::default()
-        },
         ..Default::default()
     }
 }
@@ -73,8 +63,8 @@ async fn a_short_soak_with_every_attack_passes() {
     assert_eq!(r.good.errors, 0, "{text}");
     assert_eq!(r.hostile.unexpected, 0, "{text}");
     assert!(r.good.answered >= 10, "{text}");
-    // 25 attacks over 11 kinds: every kind at least once.
-    assert_eq!(r.hostile.per_kind.len(), 11, "{text}");
+    // 25 attacks over 12 kinds: every kind at least once.
+    assert_eq!(r.hostile.per_kind.len(), 12, "{text}");
     assert!(r.hostile.sent >= 20, "{text}");
     assert!(kind(&r, "ws_flood").expected >= 1, "{text}");
     assert!(kind(&r, "half_sent_headers").expected >= 1, "{text}");
