@@ -755,17 +755,21 @@ fn lift(e: crate::Error) -> EngineError {
     }
 }
 
+/// The text of a panic's payload (a `String` or `&str`; else "panic").
+pub fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<String>()
+        .cloned()
+        .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_else(|| "panic".into())
+}
+
 /// Runs `f`, turning a panic into [`EngineError::Panicked`] so one bad job
 /// cannot take a worker (and the server) down.
 fn guarded<T>(f: impl FnOnce() -> crate::Result<T>) -> Result<T, EngineError> {
     match std::panic::catch_unwind(AssertUnwindSafe(f)) {
         Ok(r) => r.map_err(lift),
         Err(p) => {
-            let msg = p
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "panic".into());
+            let msg = panic_message(p.as_ref());
             tracing::error!(panic = %msg, "model job panicked");
             Err(EngineError::Panicked(msg))
         }

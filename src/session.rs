@@ -20,8 +20,9 @@
 //!   ([`SessionError::Full`], HTTP 503 with `Retry-After` = seconds until the
 //!   least recently used session would expire). Live sessions are never
 //!   evicted to make room: a robot mid-task keeps its history. When every
-//!   session is in use (none can expire before it goes idle), `Retry-After`
-//!   is the TTL, a lower bound, and the message says so.
+//!   session is in use (none can expire before it goes idle), the store
+//!   reports the TTL, a lower bound, with `all_in_use`; the server adds the
+//!   time a stream takes to be closed as idle.
 //! - **Frame depth**: at most [`SessionStore::max_queued_frames`] frames of
 //!   one session may be in flight at once (one being answered plus those
 //!   waiting for its lock); [`Session::try_enqueue`] refuses the next at

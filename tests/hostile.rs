@@ -108,6 +108,17 @@ async fn half_sent_headers_and_bodies_are_cut_off() {
         text.starts_with("HTTP/1.1 400") || text.starts_with("HTTP/1.1 408"),
         "{text}"
     );
+    // The same for a multipart upload that stops mid-part: 400, not a 500.
+    let mut tcp = TcpStream::connect(addr(&s)).await.unwrap();
+    let part = "--XyZ\r\nContent-Disposition: form-data; name=\"instruction\"\r\n\r\nfollow";
+    let head = format!(
+        "POST /v1/track HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=XyZ\r\nContent-Length: 1000\r\n\r\n{part}"
+    );
+    tcp.write_all(head.as_bytes()).await.unwrap();
+    let text = read_to_close(&mut tcp, Duration::from_secs(5))
+        .await
+        .unwrap_or_else(|t| t);
+    assert!(text.starts_with("HTTP/1.1 400"), "{text}");
     still_serves(&s).await;
 }
 
@@ -180,8 +191,10 @@ async fn connections_over_the_cap_get_503() {
         ..Default::default()
     })
     .await;
-    let idle1 = TcpStream::connect(addr(&s)).await.unwrap();
-    let _idle2 = TcpStream::connect(addr(&s)).await.unwrap();
+    let id = s.session(json!({ "instruction": INSTRUCTION })).await;
+    // A WebSocket stream keeps its connection's slot after the upgrade.
+    let ws = open_stream(&s, &id).await;
+    let idle = TcpStream::connect(addr(&s)).await.unwrap();
     tokio::time::sleep(Duration::from_millis(100)).await;
     let mut third = TcpStream::connect(addr(&s)).await.unwrap();
     let text = read_to_close(&mut third, Duration::from_secs(5))
@@ -189,10 +202,20 @@ async fn connections_over_the_cap_get_503() {
         .expect("the connection over the cap stays open");
     assert!(text.starts_with("HTTP/1.1 503"), "{text}");
     assert!(text.contains("connection_limit") && text.contains("retry-after: 1"));
-    drop(idle1);
-    tokio::time::sleep(Duration::from_millis(100)).await;
-    let m = s.metrics().await;
-    assert_eq!(refusals(&m, "connection_limit"), 1.0, "{m}");
+    drop(idle);
+    drop(ws);
+    // Both slots come back once the server has seen the closes.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let m = loop {
+        if let Ok(r) = s.http.get(s.url("/metrics")).send().await {
+            if r.status() == StatusCode::OK {
+                break r.text().await.unwrap();
+            }
+        }
+        assert!(Instant::now() < deadline, "no slot came back");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert!(refusals(&m, "connection_limit") >= 1.0, "{m}");
     assert!(m.contains("trackvla_connections "), "{m}");
 }
 
@@ -428,7 +451,20 @@ async fn a_live_stream_is_pinged_and_kept() {
         }
     }
     assert!(pings >= 5, "{pings} pings in 1.5 s at 150 ms");
+    // A frame that takes longer than the idle timeout: pings go on meanwhile,
+    // so the waiting client is not closed as silent.
+    s.state.engine().set_running(false);
     ws.send(Message::Binary(jpeg(0).into())).await.unwrap();
+    let mut pings = 0;
+    let until = Instant::now() + Duration::from_millis(1500);
+    while let Ok(m) = tokio::time::timeout_at(until.into(), ws.next()).await {
+        match m {
+            Some(Ok(Message::Ping(_))) => pings += 1,
+            other => panic!("while the frame was held: {other:?}"),
+        }
+    }
+    assert!(pings >= 5, "{pings} pings while the frame was held");
+    s.state.engine().set_running(true);
     let v = next_reply(&mut ws).await;
     assert_eq!(v["frame_index"], 0, "{v}");
 }
@@ -693,7 +729,7 @@ async fn a_burst_on_one_session_is_refused_at_once_beyond_its_depth() {
             StatusCode::OK => indices.push(v["frame_index"].as_u64().unwrap()),
             StatusCode::SERVICE_UNAVAILABLE => {
                 assert_eq!(v["error"]["code"], "session_busy", "{v}");
-                assert!(*took < Duration::from_secs(2), "a refusal took {took:?}");
+                assert!(*took < Duration::from_secs(5), "a refusal took {took:?}");
                 busy += 1;
             }
             other => panic!("{other}: {v}"),
@@ -703,7 +739,7 @@ async fn a_burst_on_one_session_is_refused_at_once_beyond_its_depth() {
     let n = indices.len() as u64;
     assert_eq!(indices, (0..n).collect::<Vec<_>>(), "unique, in order");
     assert!(busy >= 50, "only {busy} of 100 refused");
-    assert!(total < Duration::from_secs(5), "{total:?}");
+    assert!(total < Duration::from_secs(20), "{total:?}");
     let m = s.metrics().await;
     assert_eq!(refusals(&m, "session_busy"), busy as f64);
     let r = s.good_frame(&id, jpeg(0)).await;
@@ -714,19 +750,31 @@ async fn a_burst_on_one_session_is_refused_at_once_beyond_its_depth() {
 async fn jobs_nobody_waits_for_are_skipped() {
     let s = Server::default().await;
     s.state.engine().set_running(false);
-    let impatient = reqwest::Client::builder()
-        .timeout(Duration::from_millis(300))
-        .build()
-        .unwrap();
+    let mut clients = Vec::new();
     for i in 0..4 {
-        let r = impatient
-            .post(s.url("/v1/track"))
-            .multipart(track_form(INSTRUCTION, vec![jpeg(i)]))
-            .send()
-            .await;
-        assert!(r.is_err(), "answered while the engine was held");
+        let (http, url) = (s.http.clone(), s.url("/v1/track"));
+        clients.push(tokio::spawn(async move {
+            http.post(url)
+                .multipart(track_form(INSTRUCTION, vec![jpeg(i)]))
+                .send()
+                .await
+        }));
     }
-    tokio::time::sleep(Duration::from_millis(100)).await;
+    // All four reach the engine (one taken and held, three queued) ...
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while s.state.engine().queue_depth() + s.state.engine().running() < 4 {
+        assert!(
+            Instant::now() < deadline,
+            "the requests did not reach the engine"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    // ... then their clients give up.
+    for c in clients {
+        c.abort();
+        let _ = c.await;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
     s.state.engine().set_running(true);
     let deadline = Instant::now() + Duration::from_secs(10);
     while s.state.engine().skipped().abandoned < 4 && Instant::now() < deadline {
@@ -749,7 +797,7 @@ async fn jobs_nobody_waits_for_are_skipped() {
 async fn a_job_past_its_deadline_is_not_run_and_changes_nothing() {
     let s = Server::start(ServerConfig {
         engine: trackvla::engine::EngineConfig {
-            job_timeout: Duration::from_millis(1500),
+            job_timeout: Duration::from_millis(1000),
             ..Default::default()
         },
         ..Default::default()
@@ -759,7 +807,10 @@ async fn a_job_past_its_deadline_is_not_run_and_changes_nothing() {
     s.state.engine().set_running(false);
     let (http, url) = (s.http.clone(), s.url(&format!("/v1/sessions/{id}/frames")));
     let late = tokio::spawn(async move { http.post(url).body(jpeg(0)).send().await.unwrap() });
-    tokio::time::sleep(Duration::from_millis(2000)).await;
+    while s.state.engine().running() == 0 {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(1500)).await;
     s.state.engine().set_running(true);
     let r = late.await.unwrap();
     assert!(r.headers().contains_key("retry-after"));

@@ -19,6 +19,8 @@ use crate::model::TrackVla;
 const TINY_CONFIG: &[u8] = include_bytes!("../../weights/tiny/config.json");
 const TINY_WEIGHTS: &[u8] = include_bytes!("../../weights/tiny/model.safetensors");
 const TINY_TOKENIZER: &[u8] = include_bytes!("../../weights/tiny/tokenizer.json");
+/// Largest accepted duration flag, in seconds.
+const MAX_SECS: u64 = 86_400;
 /// Where the default model is looked for first (relative to the working dir).
 const TINY_DIR: &str = "weights/tiny";
 
@@ -157,8 +159,14 @@ impl ServeArgs {
             ("--session-queue", self.session_queue as u64),
             ("--job-timeout-secs", self.job_timeout_secs),
             ("--max-text-bytes", self.max_text_bytes as u64),
+            ("--session-ttl-secs", self.session_ttl_secs),
         ] {
             anyhow::ensure!(v > 0, "{flag} must be at least 1");
+            // Durations are added to clock readings; keep them far from overflow.
+            anyhow::ensure!(
+                !flag.ends_with("-secs") || v <= MAX_SECS,
+                "{flag} must be at most {MAX_SECS} (a day)"
+            );
         }
         anyhow::ensure!(
             self.max_decodes != Some(0),
@@ -326,7 +334,7 @@ pub fn serve_main(args: ServeArgs) -> anyhow::Result<()> {
         .thread_name("trackvla-http")
         .build()
         .context("starting the tokio runtime")?;
-    rt.block_on(async move {
+    let served = rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(&args.addr)
             .await
             .with_context(|| format!("binding {}; is the port in use?", args.addr))?;
@@ -354,6 +362,10 @@ pub fn serve_main(args: ServeArgs) -> anyhow::Result<()> {
             let _ = first_rx.await;
         })
         .await?;
-        Ok(())
-    })
+        anyhow::Ok(())
+    });
+    // Past the drain deadline, blocking tasks (an engine still finishing a
+    // job) must not hold the process: do not wait for them.
+    rt.shutdown_background();
+    served
 }

@@ -1,7 +1,9 @@
-//! The accept loop: HTTP/1.1 (and h2c) connections served by hyper with a
-//! header read timeout, at most `max_connections` open at once, each request
-//! tagged with its peer address (for per-client rate limits), and all of them
-//! watched for a graceful drain at shutdown.
+//! The accept loop: HTTP/1.1 connections served by hyper with a header read
+//! timeout, at most `max_connections` open at once (WebSocket streams
+//! included: an upgraded connection keeps its slot), each request tagged with
+//! its peer address (for per-client rate limits) and its [`Slot`], and all of
+//! them watched for a graceful drain at shutdown. HTTP/2 is not served: its
+//! idle connections would escape the header timeout.
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -15,13 +17,30 @@ use hyper_util::server::conn::auto::Builder;
 use hyper_util::server::graceful::GracefulShutdown;
 use tokio::io::AsyncWriteExt;
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::Semaphore;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tower::ServiceExt;
 
 use super::AppState;
 
 /// The body of the reply to a connection over the cap.
 const OVER_CAP: &str = r#"{"error":{"code":"connection_limit","message":"the server holds its maximum of open connections; retry shortly"}}"#;
+
+/// A connection's place under the cap, shared by its connection task and, for
+/// a WebSocket, the stream that outlives the HTTP connection: the slot is
+/// freed (and the open-connection gauge lowered) when the last holder drops.
+#[derive(Clone)]
+pub struct Slot(#[allow(dead_code)] Arc<SlotInner>);
+
+struct SlotInner {
+    _permit: OwnedSemaphorePermit,
+    open: prometheus::IntGauge,
+}
+
+impl Drop for SlotInner {
+    fn drop(&mut self) {
+        self.open.dec();
+    }
+}
 
 /// Accepts connections until `shutdown` resolves; returns the handle that
 /// drains the ones still open.
@@ -34,12 +53,11 @@ pub(super) async fn accept(
     let cfg = state.config();
     let slots = Arc::new(Semaphore::new(cfg.max_connections.max(1)));
     let graceful = GracefulShutdown::new();
-    let mut builder = Builder::new(TokioExecutor::new());
+    let mut builder = Builder::new(TokioExecutor::new()).http1_only();
     builder
         .http1()
         .timer(TokioTimer::new())
         .header_read_timeout(cfg.header_timeout);
-    builder.http2().timer(TokioTimer::new());
     tokio::pin!(shutdown);
     loop {
         let (stream, peer) = tokio::select! {
@@ -54,28 +72,33 @@ pub(super) async fn accept(
             },
             _ = &mut shutdown => break,
         };
-        let Ok(slot) = slots.clone().try_acquire_owned() else {
+        let Ok(permit) = slots.clone().try_acquire_owned() else {
             state.metrics().refused("connection_limit");
             tokio::spawn(refuse(stream));
             continue;
         };
         let _ = stream.set_nodelay(true);
+        let open = state.metrics().connections.clone();
+        open.inc();
+        let slot = Slot(Arc::new(SlotInner {
+            _permit: permit,
+            open,
+        }));
         let svc = router.clone();
+        let conn_slot = slot.clone();
         let service = hyper::service::service_fn(move |mut req: hyper::Request<Incoming>| {
             req.extensions_mut().insert(ConnectInfo(peer));
+            req.extensions_mut().insert(conn_slot.clone());
             svc.clone().oneshot(req)
         });
         let conn = builder
             .serve_connection_with_upgrades(TokioIo::new(stream), service)
             .into_owned();
         let conn = graceful.watch(conn);
-        let open = state.metrics().connections.clone();
-        open.inc();
         tokio::spawn(async move {
             if let Err(e) = conn.await {
                 tracing::debug!(%peer, error = %e, "connection ended with an error");
             }
-            open.dec();
             drop(slot);
         });
     }
@@ -98,8 +121,12 @@ async fn refuse(mut stream: TcpStream) {
 
 /// The peer of a request, when it came through [`accept`].
 pub(super) fn peer_ip(req: &axum::extract::Request) -> std::net::IpAddr {
-    req.extensions()
-        .get::<ConnectInfo<SocketAddr>>()
-        .map(|c| c.0.ip())
+    ip_of(req.extensions().get::<ConnectInfo<SocketAddr>>().cloned())
+}
+
+/// The address of a peer; unspecified when the request did not come through
+/// [`accept`] (one shared bucket then).
+pub(super) fn ip_of(peer: Option<ConnectInfo<SocketAddr>>) -> std::net::IpAddr {
+    peer.map(|c| c.0.ip())
         .unwrap_or(std::net::IpAddr::V4(std::net::Ipv4Addr::UNSPECIFIED))
 }

@@ -183,9 +183,15 @@ impl From<MultipartRejection> for ApiError {
     }
 }
 
+/// A part that cannot be read is the client's fault (a broken or stalled
+/// stream, a malformed part): 400, never the 500 axum gives a failed read.
 impl From<MultipartError> for ApiError {
     fn from(r: MultipartError) -> Self {
-        body_error(r.status(), r.body_text())
+        let status = match r.status() {
+            StatusCode::PAYLOAD_TOO_LARGE => StatusCode::PAYLOAD_TOO_LARGE,
+            _ => StatusCode::BAD_REQUEST,
+        };
+        body_error(status, r.body_text())
     }
 }
 

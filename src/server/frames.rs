@@ -6,6 +6,7 @@
 //! `--max-decodes` permits, so a burst of large frames cannot take every core
 //! or every byte of memory at once.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -42,7 +43,8 @@ pub(crate) async fn check_text(
 /// the request timeout). Each frame is cut to the vision tower's centre crop
 /// as soon as it is decoded (SPEC §1.1; the tower's own preprocessing leaves a
 /// crop unchanged), so a request holds one full-size frame at a time and the
-/// model worker receives only crops.
+/// model worker receives only crops. The permit stays with the decoding task;
+/// if the client goes away, the task stops at the next frame.
 pub(crate) async fn decode_frames(
     state: &AppState,
     frames: Vec<Bytes>,
@@ -50,31 +52,48 @@ pub(crate) async fn decode_frames(
     let limits = state.config().image_limits;
     let size = state.engine().info().image_size;
     let t = Instant::now();
-    let _permit = state
+    let permit = state
         .decode_gate()
-        .acquire()
+        .clone()
+        .acquire_owned()
         .await
         .map_err(|_| ApiError::shutting_down())?;
+    let cancel = CancelOnDrop::default();
+    let cancelled = cancel.0.clone();
     let images = tokio::task::spawn_blocking(move || {
-        frames
-            .iter()
-            .enumerate()
-            .map(|(i, b)| {
-                decode_image(b, limits)
-                    .map(|img| resize_center_crop(&img, size))
-                    .map_err(|e| {
-                        let mut err = ApiError::from(e);
-                        if frames.len() > 1 {
-                            err.message = format!("frame {i}: {}", err.message);
-                        }
-                        err
-                    })
-            })
-            .collect::<Result<Vec<_>, ApiError>>()
+        let _permit = permit;
+        let n = frames.len();
+        let mut out = Vec::with_capacity(n);
+        for (i, b) in frames.iter().enumerate() {
+            if cancelled.load(Ordering::Relaxed) {
+                return Err(ApiError::internal("the request was abandoned"));
+            }
+            let img = decode_image(b, limits).map_err(|e| {
+                let mut err = ApiError::from(e);
+                if n > 1 {
+                    err.message = format!("frame {i}: {}", err.message);
+                }
+                err
+            })?;
+            out.push(resize_center_crop(&img, size));
+        }
+        Ok(out)
     })
     .await
     .map_err(|e| ApiError::internal(e.to_string()))??;
+    drop(cancel);
     Ok((images, ms(t)))
+}
+
+/// Raises its flag when dropped: a blocking task watching it stops early
+/// once the request that started it is gone.
+#[derive(Default)]
+pub(crate) struct CancelOnDrop(pub(crate) Arc<AtomicBool>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
 }
 
 /// The reply to a tracking step, with every stage timed into the metrics.

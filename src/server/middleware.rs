@@ -29,7 +29,8 @@ fn bearer(value: &str) -> Option<&str> {
         .filter(|t| !t.is_empty())
 }
 
-fn too_many(what: &str, wait: std::time::Duration) -> ApiError {
+/// 429 `rate_limited` for `what` with the time until a token is back.
+pub(super) fn too_many(what: &str, wait: std::time::Duration) -> ApiError {
     let secs = wait.as_secs_f64().ceil().max(1.0) as u64;
     ApiError::new(
         StatusCode::TOO_MANY_REQUESTS,
@@ -175,11 +176,7 @@ pub(super) async fn count_request(
 /// A handler that panicked: 500 `internal`, logged; the connection and the
 /// server carry on.
 pub(super) fn panic_reply(err: Box<dyn Any + Send + 'static>) -> Response {
-    let msg = err
-        .downcast_ref::<String>()
-        .cloned()
-        .or_else(|| err.downcast_ref::<&str>().map(|s| s.to_string()))
-        .unwrap_or_else(|| "panic".into());
+    let msg = crate::engine::panic_message(err.as_ref());
     ApiError::internal(format!("the request handler failed: {msg}")).into_response()
 }
 

@@ -18,7 +18,7 @@
 //! [`crate::session`]. See `docs/SERVER.md` for the wire format.
 
 pub mod cli;
-mod conn;
+pub(crate) mod conn;
 pub mod error;
 pub mod frames;
 pub mod metrics;
@@ -135,8 +135,10 @@ struct Shared {
     engine: Engine,
     sessions: SessionStore,
     metrics: Metrics,
-    /// Permits for frame decoding (`max_decodes`).
-    decode_gate: Semaphore,
+    /// Permits for frame decoding (`max_decodes`), held by the blocking task
+    /// that decodes (so a client that goes away does not free its permit
+    /// while its frames are still being decoded).
+    decode_gate: Arc<Semaphore>,
     session_rate: RateLimiter,
     auth_failures: RateLimiter,
     /// Mean model time per job (ms, as f64 bits): an exponential average of
@@ -174,7 +176,7 @@ impl AppState {
         let (shutdown_tx, _) = watch::channel(false);
         Ok(Self {
             inner: Arc::new(Shared {
-                decode_gate: Semaphore::new(config.max_decodes.max(1)),
+                decode_gate: Arc::new(Semaphore::new(config.max_decodes.max(1))),
                 session_rate: RateLimiter::new(config.session_rate),
                 auth_failures: RateLimiter::new(config.auth_failure_rate),
                 job_ms: AtomicU64::new(0f64.to_bits()),
@@ -200,7 +202,7 @@ impl AppState {
     pub fn metrics(&self) -> &Metrics {
         &self.inner.metrics
     }
-    pub(crate) fn decode_gate(&self) -> &Semaphore {
+    pub(crate) fn decode_gate(&self) -> &Arc<Semaphore> {
         &self.inner.decode_gate
     }
     pub(crate) fn session_rate(&self) -> &RateLimiter {
@@ -249,10 +251,6 @@ impl AppState {
     /// Resolves once shutdown has begun.
     pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
         self.inner.shutdown_tx.subscribe()
-    }
-    /// Whether shutdown has begun.
-    pub fn shutting_down(&self) -> bool {
-        *self.inner.shutdown_tx.borrow()
     }
     /// Registers an open WebSocket stream.
     pub fn stream_opened(&self) -> StreamGuard {

@@ -92,17 +92,9 @@ pub async fn create_session(
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
     let req: CreateSessionRequest = json_body(&headers, &body?)?;
-    let ip = peer.map_or(std::net::IpAddr::V4(std::net::Ipv4Addr::UNSPECIFIED), |p| {
-        p.0 .0.ip()
-    });
+    let ip = super::conn::ip_of(peer.map(|Extension(c)| c));
     if let Err(wait) = state.session_rate().take(ip) {
-        let secs = wait.as_secs_f64().ceil().max(1.0) as u64;
-        return Err(ApiError::new(
-            StatusCode::TOO_MANY_REQUESTS,
-            "rate_limited",
-            format!("too many sessions created from this address; retry in {secs} s"),
-        )
-        .with_retry_after(secs));
+        return Err(super::middleware::too_many("sessions created", wait));
     }
     check_text(&state, req.instruction.clone(), TextKind::Instruction).await?;
     let noise = if req.zero_noise {
@@ -117,10 +109,18 @@ pub async fn create_session(
             // Every session has a stream or a frame in flight: none can expire
             // before a stream goes quiet (the idle timeout) and then idles a TTL.
             SessionError::Full {
-                all_in_use: true, ..
+                all_in_use: true,
+                max,
+                ..
             } => {
                 let wait = state.config().ws_idle_timeout + state.config().session_ttl;
-                ApiError::from(e).with_retry_after(wait.as_secs_f64().ceil() as u64)
+                let secs = wait.as_secs_f64().ceil() as u64;
+                ApiError::new(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "session_limit",
+                    format!("all {max} sessions are in use (open streams or frames in flight); none can expire within {secs} s; delete one or retry then"),
+                )
+                .with_retry_after(secs)
             }
             e => ApiError::from(e),
         })?;
@@ -214,7 +214,15 @@ pub async fn latest_frame_png(
     };
     let camera_height = state.engine().info().camera_height;
     let limits = state.config().image_limits;
+    // Decoding and encoding a full frame: behind the same gate as frames.
+    let permit = state
+        .decode_gate()
+        .clone()
+        .acquire_owned()
+        .await
+        .map_err(|_| ApiError::shutting_down())?;
     let png = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+        let _permit = permit;
         let mut img = decode_image(&frame, limits)?;
         overlay::draw_waypoints(&mut img, &waypoints, camera_height);
         let mut out = std::io::Cursor::new(Vec::new());
@@ -231,6 +239,7 @@ pub async fn latest_frame_png(
 pub async fn stream(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    slot: Option<Extension<super::conn::Slot>>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let s = session(&state, &id)?;
@@ -242,10 +251,15 @@ pub async fn stream(
         )
     })?;
     let max = state.config().max_body_bytes;
+    // The stream keeps the connection's slot under `--max-connections`.
+    let slot = slot.map(|Extension(slot)| slot);
     Ok(ws
         .max_message_size(max)
         .max_frame_size(max)
-        .on_upgrade(move |socket| super::ws::serve_socket(state, s, socket)))
+        .on_upgrade(move |socket| async move {
+            super::ws::serve_socket(state, s, socket).await;
+            drop(slot);
+        }))
 }
 
 /// The fields of a stateless multipart request.

@@ -4,8 +4,9 @@
 //! `{"instruction": "…"}` changes the instruction from the next processed
 //! frame on (no reply). Server → client: one text message per processed
 //! frame, the same JSON as `POST …/frames` plus `dropped_frames`, or an error
-//! `{"error":{"code","message"}}`; errors never close the stream, except
-//! `session_not_found` (the session was deleted or expired).
+//! `{"error":{"code","message"}}`; an error does not close the stream, except
+//! `session_not_found` (the session was deleted or expired). The stream is
+//! also closed when it goes quiet or leaves its error replies unread (below).
 //!
 //! Newest frame wins: a reader keeps only the latest unprocessed frame; when
 //! a newer one arrives first, the older is dropped and counted, and the next
@@ -193,7 +194,21 @@ where
             }
             if let Some(frame) = p.frame {
                 state.metrics().dropped_frames.inc_by(p.dropped);
-                let sent = match session_frame(&state, &session, frame, Some(p.dropped)).await {
+                // Keep pinging while the frame is processed, so a client that
+                // waits for a slow answer is not taken for a silent one.
+                let step = session_frame(&state, &session, frame, Some(p.dropped));
+                tokio::pin!(step);
+                let result = loop {
+                    tokio::select! {
+                        r = &mut step => break r,
+                        _ = ping.tick() => {
+                            if !ping_sent(&mut sink, idle).await {
+                                return End::Client;
+                            }
+                        }
+                    }
+                };
+                let sent = match result {
                     Ok(reply) => send_json(&mut sink, &reply, idle).await,
                     Err(e) => {
                         state.metrics().refused(e.code);
@@ -220,8 +235,7 @@ where
             tokio::select! {
                 _ = notified => {}
                 _ = ping.tick() => {
-                    let sent = tokio::time::timeout(idle, sink.send(Message::Ping(Bytes::new()))).await;
-                    if !matches!(sent, Ok(Ok(()))) {
+                    if !ping_sent(&mut sink, idle).await {
                         return End::Client;
                     }
                 }
@@ -243,6 +257,14 @@ where
         let _ = tokio::time::timeout(Duration::from_secs(1), close).await;
     }
     tracing::info!(session = %session.id, reason = ?end, "stream closed");
+}
+
+/// Sends a ping; false if it could not be sent within `limit`.
+async fn ping_sent<S: Sink<Message> + Unpin>(sink: &mut S, limit: Duration) -> bool {
+    matches!(
+        tokio::time::timeout(limit, sink.send(Message::Ping(Bytes::new()))).await,
+        Ok(Ok(()))
+    )
 }
 
 /// Sends one JSON text message, giving up after `limit` (a client that does
