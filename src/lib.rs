@@ -50,6 +50,21 @@ pub fn tune_allocator() {
     }
 }
 
+/// [`tune_allocator`] for a long-running server: at most two malloc arenas
+/// (each thread of tokio's blocking pool would otherwise get its own, and
+/// every arena keeps its high-water mark of decoded frames), and freed memory
+/// above 16 MiB at the top of a heap goes back to the OS, so a burst of large
+/// frames does not stay resident for the life of the process.
+pub fn tune_allocator_for_serving() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; it is called before
+    // the server starts its threads.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 16 << 20);
+    }
+}
+
 /// Milliseconds since `t`: the unit of every stage timing (replies, metrics, logs).
 pub fn elapsed_ms(t: std::time::Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3

@@ -245,7 +245,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             trackvla::model::loader::write_random_checkpoint(&config, &out, seed, dtype.into())?;
             eprintln!("wrote {}", out.display());
         }
-        Cmd::Serve(args) => trackvla::server::cli::serve_main(args)?,
+        Cmd::Serve(args) => {
+            trackvla::tune_allocator_for_serving();
+            trackvla::server::cli::serve_main(args)?
+        }
         Cmd::Eval(args) => trackvla::sim::cli::run_eval(args)?,
         Cmd::Train(args) => trackvla::train::cli::train_main(*args)?,
         Cmd::TrainDiag(args) => trackvla::train::diag::train_diag_main(*args)?,
