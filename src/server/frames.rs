@@ -52,12 +52,7 @@ pub(crate) async fn decode_frames(
     let limits = state.config().image_limits;
     let size = state.engine().info().image_size;
     let t = Instant::now();
-    let permit = state
-        .decode_gate()
-        .clone()
-        .acquire_owned()
-        .await
-        .map_err(|_| ApiError::shutting_down())?;
+    let permit = state.decode_permit().await?;
     let cancel = CancelOnDrop::default();
     let cancelled = cancel.0.clone();
     let images = tokio::task::spawn_blocking(move || {

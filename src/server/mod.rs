@@ -37,7 +37,7 @@ use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post};
 use axum::Router;
 use tokio::net::TcpListener;
-use tokio::sync::{watch, Semaphore};
+use tokio::sync::{watch, OwnedSemaphorePermit, Semaphore};
 
 use crate::engine::{Engine, EngineConfig, EngineError};
 use crate::model::preprocess::ImageLimits;
@@ -202,8 +202,15 @@ impl AppState {
     pub fn metrics(&self) -> &Metrics {
         &self.inner.metrics
     }
-    pub(crate) fn decode_gate(&self) -> &Arc<Semaphore> {
-        &self.inner.decode_gate
+    /// Waits for a decode permit (`--max-decodes`); move it into the task
+    /// that decodes.
+    pub(crate) async fn decode_permit(&self) -> Result<OwnedSemaphorePermit, ApiError> {
+        self.inner
+            .decode_gate
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| ApiError::shutting_down())
     }
     pub(crate) fn session_rate(&self) -> &RateLimiter {
         &self.inner.session_rate

@@ -215,12 +215,7 @@ pub async fn latest_frame_png(
     let camera_height = state.engine().info().camera_height;
     let limits = state.config().image_limits;
     // Decoding and encoding a full frame: behind the same gate as frames.
-    let permit = state
-        .decode_gate()
-        .clone()
-        .acquire_owned()
-        .await
-        .map_err(|_| ApiError::shutting_down())?;
+    let permit = state.decode_permit().await?;
     let png = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
         let _permit = permit;
         let mut img = decode_image(&frame, limits)?;
