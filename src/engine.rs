@@ -118,6 +118,19 @@ pub struct ModelInfo {
     pub max_new_tokens: usize,
     /// Side of the vision tower's square input crop in pixels.
     pub image_size: usize,
+    /// Where the model runs: `cpu`, `cuda:N` or `metal:N`.
+    pub device: String,
+    /// The compute dtype (`f32`, `f16`, `bf16`).
+    pub dtype: String,
+}
+
+/// `cpu`, `cuda:N` or `metal:N`: a device as flags and `/healthz` name it.
+pub fn device_name(device: &candle_core::Device) -> String {
+    match device.location() {
+        candle_core::DeviceLocation::Cpu => "cpu".into(),
+        candle_core::DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
+        candle_core::DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
+    }
 }
 
 impl ModelInfo {
@@ -132,6 +145,8 @@ impl ModelInfo {
             max_text_bytes: config.max_text_bytes,
             context_tokens: model.config.llm.max_position_embeddings,
             max_new_tokens: model.config.max_new_tokens,
+            device: device_name(model.device()),
+            dtype: model.dtype().as_str().to_string(),
         }
     }
 }

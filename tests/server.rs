@@ -32,6 +32,8 @@ async fn health_and_metrics() {
     let v: Value = r.json().await.unwrap();
     assert_eq!(v["status"], "ok");
     assert_eq!(v["can_track"], true);
+    assert_eq!(v["device"], "cpu");
+    assert_eq!(v["dtype"], "f32");
 
     let id = s.session(json!({ "instruction": INSTRUCTION })).await;
     s.good_frame(&id, jpeg(0)).await;

@@ -296,6 +296,8 @@ fn load(args: &ServeArgs) -> anyhow::Result<(TrackVla, String)> {
         llm_width = m.config.llm.hidden_size,
         can_track = m.can_track(),
         history_frames = m.config.history_frames,
+        device = %crate::engine::device_name(m.device()),
+        dtype = m.dtype().as_str(),
         "model loaded"
     );
     Ok((m, name))

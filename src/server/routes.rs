@@ -41,6 +41,8 @@ pub async fn healthz(State(state): State<AppState>) -> (StatusCode, Json<serde_j
             "status": status,
             "can_track": m.can_track,
             "history_frames": m.history_frames,
+            "device": m.device,
+            "dtype": m.dtype,
             "sessions": state.sessions().len(),
             "queue_depth": state.engine().queue_depth(),
             "uptime_s": state.uptime().as_secs(),
