@@ -383,7 +383,14 @@ impl Preprocessor {
     }
 
     /// RGB image of any size → pixel values `(3, S, S)` f32.
+    ///
+    /// A frame that is already the `S`×`S` crop (the server crops each frame
+    /// as it decodes it) is normalised as it is: the crop of a crop is itself.
     pub fn forward(&self, img: &RgbImage, device: &Device) -> Result<Tensor> {
+        let s = self.image_size as u32;
+        if img.dimensions() == (s, s) {
+            return self.normalise(img, device);
+        }
         self.normalise(&resize_center_crop(img, self.image_size), device)
     }
 
