@@ -30,6 +30,7 @@ pub mod protocol;
 pub mod server;
 pub mod session;
 pub mod sim;
+pub mod store;
 pub mod train;
 pub mod weights;
 

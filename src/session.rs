@@ -49,8 +49,42 @@ pub struct SessionState {
     /// Index the next answered frame gets (0-based).
     pub next_index: u64,
     /// The last answered frame as sent (JPEG/PNG bytes) and its waypoints,
-    /// for `GET …/frames/latest.png`.
+    /// for `GET …/frames/latest.png` (kept by the replica that answered it).
     pub last_frame: Option<(Bytes, Vec<[f32; 3]>)>,
+    /// The last answered frame's idempotency key and its reply (JSON), so a
+    /// frame retried with the same `Idempotency-Key` is answered again
+    /// without being counted twice.
+    pub last_reply: Option<(String, String)>,
+    /// When the session was created (ms since the Unix epoch).
+    pub created_ms: u64,
+    /// With a shared store: the stored version this copy reflects (0: not
+    /// known to be current; the next use reloads it).
+    pub version: u64,
+    /// With a shared store: this replica answered the session's last frame
+    /// (or created it) and nothing has changed it since, so while the store
+    /// is unreachable this copy is known fresh and may go on serving.
+    pub answered_here: bool,
+    /// With a shared store: this copy has frames or changes the store has
+    /// not seen (answered while it was unreachable); written back later.
+    pub unsynced: bool,
+}
+
+impl SessionState {
+    /// A session that has seen no frame yet.
+    pub fn new(instruction: String, noise: Noise) -> Self {
+        Self {
+            instruction,
+            noise,
+            history: VecDeque::new(),
+            next_index: 0,
+            last_frame: None,
+            last_reply: None,
+            created_ms: crate::store::now_ms(),
+            version: 0,
+            answered_here: false,
+            unsynced: false,
+        }
+    }
 }
 
 impl SessionState {
@@ -160,9 +194,14 @@ pub enum SessionError {
     Busy { id: String, max: usize },
 }
 
+/// A new session id: 32 hex digits, random.
+pub fn new_id() -> String {
+    uuid::Uuid::new_v4().simple().to_string()
+}
+
 /// Whole seconds of `d`, rounded up, at least 1 (a `Retry-After` of 0 would
 /// invite an immediate retry that fails the same way).
-fn ceil_secs(d: Duration) -> u64 {
+pub fn ceil_secs(d: Duration) -> u64 {
     let s = d.as_secs() + u64::from(d.subsec_nanos() > 0);
     s.max(1)
 }
@@ -222,24 +261,59 @@ impl SessionStore {
                 all_in_use: soonest.is_none(),
             });
         }
-        let id = uuid::Uuid::new_v4().simple().to_string();
-        let s = Arc::new(Session {
-            id: id.clone(),
-            state: Mutex::new(SessionState {
-                instruction,
-                noise,
-                history: VecDeque::new(),
-                next_index: 0,
-                last_frame: None,
-            }),
+        let id = new_id();
+        let s = self.session(id.clone(), SessionState::new(instruction, noise));
+        map.insert(id, s.clone());
+        Ok(s)
+    }
+
+    fn session(&self, id: String, state: SessionState) -> Arc<Session> {
+        Arc::new(Session {
+            id,
+            state: Mutex::new(state),
             last_used: StdMutex::new(Instant::now()),
             active: AtomicUsize::new(0),
             removed: AtomicBool::new(false),
             queued_frames: AtomicUsize::new(0),
             max_queued_frames: self.max_queued_frames.max(1),
-        });
-        map.insert(id, s.clone());
-        Ok(s)
+        })
+    }
+
+    /// Caches session `id` with `state` (created in, or loaded from, a shared
+    /// store, which enforces the fleet-wide cap). Expired sessions are freed
+    /// first; a copy already cached is returned instead (two requests loading
+    /// the same session at once keep one copy).
+    pub fn insert(&self, id: &str, state: SessionState) -> Arc<Session> {
+        let mut map = self.map();
+        if map.len() >= self.max_sessions {
+            map.retain(|_, s| {
+                let keep = !self.expired(s);
+                if !keep {
+                    s.removed.store(true, Ordering::SeqCst);
+                }
+                keep
+            });
+        }
+        if let Some(s) = map.get(id).filter(|s| !self.expired(s)) {
+            return s.clone();
+        }
+        let s = self.session(id.to_string(), state);
+        map.insert(id.to_string(), s.clone());
+        s
+    }
+
+    /// Sessions held here that are in use (open streams, frames in flight).
+    pub fn active_ids(&self) -> Vec<String> {
+        self.map()
+            .values()
+            .filter(|s| s.is_active())
+            .map(|s| s.id.clone())
+            .collect()
+    }
+
+    /// Every session held here (expired ones not yet swept included).
+    pub fn all(&self) -> Vec<Arc<Session>> {
+        self.map().values().cloned().collect()
     }
 
     /// The live session `id`; `None` if unknown or expired (an expired one is

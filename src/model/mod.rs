@@ -6,6 +6,7 @@
 
 pub mod action_head;
 pub mod diffusion;
+pub mod fingerprint;
 pub mod fused;
 pub mod llama;
 pub mod loader;
@@ -16,6 +17,8 @@ pub mod projector;
 pub mod prompt;
 pub mod tokenizer;
 pub mod vision;
+
+pub use fingerprint::fingerprint;
 
 use std::collections::HashMap;
 use std::time::Instant;

@@ -132,7 +132,24 @@ pub struct ServeArgs {
     /// Longest instruction or question in bytes (400 `text_too_long`).
     #[arg(long, default_value_t = 1024)]
     pub max_text_bytes: usize,
+    /// Shared session store of a fleet, `redis://[:PASSWORD@]HOST:PORT[/DB]`:
+    /// any replica can then answer any session, and sessions survive a
+    /// replica. Default: sessions live in this process.
+    #[arg(long, env = "TRACKVLA_SESSION_STORE", hide_env_values = true)]
+    pub session_store: Option<String>,
+    /// This replica's name in the `X-Trackvla-Replica` response header
+    /// (default: the address it listens on, HOST:PORT).
+    #[arg(long, env = "TRACKVLA_REPLICA_ID")]
+    pub replica_id: Option<String>,
+    /// Longest wait for one reply of the session store, in milliseconds.
+    #[arg(long, default_value_t = 500)]
+    pub store_timeout_ms: u64,
 }
+
+/// How long a frame's lease on a session lasts in the shared store without
+/// renewal (renewed every third of it while the frame runs): a replica that
+/// dies mid-frame holds its session up for at most this long.
+const STORE_LEASE: Duration = Duration::from_secs(3);
 
 impl ServeArgs {
     /// The checked server settings.
@@ -195,7 +212,42 @@ impl ServeArgs {
             limits.min_side
         );
         let secs = Duration::from_secs;
+        anyhow::ensure!(
+            (1..=60_000).contains(&self.store_timeout_ms),
+            "--store-timeout-ms must be 1–60000"
+        );
+        let store = match &self.session_store {
+            Some(url) if url.trim().is_empty() => anyhow::bail!(
+                "the session store (--session-store / TRACKVLA_SESSION_STORE) is set but empty"
+            ),
+            Some(url) => {
+                // The URL may hold a password: name only its scheme in errors.
+                anyhow::ensure!(
+                    url.starts_with("redis://") || url.starts_with("rediss://"),
+                    "the session store must be a redis://… URL"
+                );
+                Some(crate::store::StoreConfig {
+                    url: url.clone(),
+                    // Set once the model is loaded (its fingerprint).
+                    namespace: String::new(),
+                    ttl: secs(self.session_ttl_secs),
+                    max_sessions: self.max_sessions,
+                    window: 0,
+                    lease: STORE_LEASE,
+                    timeout: Duration::from_millis(self.store_timeout_ms),
+                })
+            }
+            None => None,
+        };
+        if let Some(id) = &self.replica_id {
+            anyhow::ensure!(
+                !id.is_empty() && id.len() <= 128 && id.bytes().all(|b| b.is_ascii_graphic()),
+                "--replica-id must be 1–128 visible ASCII characters"
+            );
+        }
         Ok(ServerConfig {
+            store,
+            replica_id: self.replica_id.clone().unwrap_or_default(),
             api_key,
             allowed_origins: self.allowed_origin.clone(),
             max_decodes: self.max_decodes.unwrap_or(defaults.max_decodes),
@@ -329,8 +381,18 @@ pub async fn shutdown_signal() {
 
 /// `trackvla serve`: load, bind, serve until a signal, finish in-flight work.
 pub fn serve_main(args: ServeArgs) -> anyhow::Result<()> {
-    let config = args.config()?;
-    let (model, _name) = load(&args)?;
+    let mut config = args.config()?;
+    let (model, name) = load(&args)?;
+    if let Some(store) = &mut config.store {
+        let quantize = args.quantize.map(|q| format!("{q:?}"));
+        store.namespace = crate::model::fingerprint(&name, model.dtype(), quantize.as_deref(), 0)
+            .context("fingerprinting the model for the session store")?;
+        store.window = model.config.history_frames;
+        tracing::info!(
+            fingerprint = %store.namespace,
+            "sessions are kept in the shared session store"
+        );
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("trackvla-http")
@@ -349,6 +411,9 @@ pub fn serve_main(args: ServeArgs) -> anyhow::Result<()> {
         } else {
             "no API key"
         };
+        if config.replica_id.is_empty() {
+            config.replica_id = local.to_string();
+        }
         let state = AppState::new(Arc::new(model), config)?;
         tracing::info!(addr = %local, auth, "listening on http://{local}");
         // The first signal drains; a second one exits at once.

@@ -14,7 +14,7 @@ use axum::body::Bytes;
 use image::RgbImage;
 
 use super::error::ApiError;
-use super::AppState;
+use super::{sync, AppState};
 use crate::elapsed_ms as ms;
 pub(crate) use crate::engine::TextKind;
 use crate::engine::{TrackJob, TrackResult};
@@ -130,13 +130,17 @@ pub(crate) fn track_reply(
 
 /// One frame of a session: decode, encode once, track with the session's
 /// history window, then slide the window. Holding the session's lock for the
-/// whole step answers a session's frames one at a time, in arrival order.
-/// On any error the session is left as it was (the frame does not count).
+/// whole step answers a session's frames one at a time, in arrival order;
+/// with a shared store the session's lease does the same across replicas
+/// ([`super::sync`]). On any error the session is left as it was (the frame
+/// does not count). A frame whose `key` (`Idempotency-Key`) is the last
+/// answered frame's gets that reply again.
 pub(crate) async fn session_frame(
     state: &AppState,
     session: &Arc<Session>,
     frame: Bytes,
     dropped_frames: Option<u64>,
+    key: Option<String>,
 ) -> Result<TrackReply, ApiError> {
     let _active = session.activate();
     // Cheap refusals before waiting for the session or decoding anything.
@@ -146,31 +150,36 @@ pub(crate) async fn session_frame(
     if session.is_removed() {
         return Err(ApiError::session_not_found(&session.id));
     }
+    let step = sync::begin_frame(state, session, &mut st, key.as_deref()).await?;
+    if let sync::Step::Replay(reply) = &step {
+        return serde_json::from_str(reply)
+            .map_err(|e| ApiError::internal(format!("a stored reply is unreadable: {e}")));
+    }
     let start = Instant::now();
-    let (images, decode_ms) = decode_frames(state, vec![frame.clone()]).await?;
-    let job = TrackJob {
-        history: st.history.iter().cloned().collect(),
-        images,
-        instruction: st.instruction.clone(),
-        noise: st.noise.clone(),
+    let work = async {
+        let (images, decode_ms) = decode_frames(state, vec![frame.clone()]).await?;
+        let job = TrackJob {
+            history: st.history.iter().cloned().collect(),
+            images,
+            instruction: st.instruction.clone(),
+            noise: st.noise.clone(),
+        };
+        let res = state
+            .engine()
+            .track(job)
+            .await
+            .map_err(|e| state.engine_error(e))?;
+        Ok((res, decode_ms))
     };
-    let res = state
-        .engine()
-        .track(job)
-        .await
-        .map_err(|e| state.engine_error(e))?;
+    let (res, decode_ms) = sync::holding(state, &session.id, &step, work).await?;
     state.record_job_ms(res.model_ms());
     let tokens = res
         .new_frames
         .first()
         .cloned()
         .ok_or_else(|| ApiError::internal("the engine returned no frame tokens"))?;
-    st.push_frame(tokens, state.engine().info().history_frames);
     let index = st.next_index;
-    st.next_index += 1;
-    st.last_frame = Some((frame, res.output.best.clone()));
-    drop(st);
-    Ok(track_reply(
+    let reply = track_reply(
         state,
         Some(session.id.clone()),
         index,
@@ -178,5 +187,20 @@ pub(crate) async fn session_frame(
         decode_ms,
         start,
         dropped_frames,
-    ))
+    );
+    let stored = match &key {
+        Some(k) => Some((
+            k.clone(),
+            serde_json::to_string(&reply).map_err(|e| ApiError::internal(e.to_string()))?,
+        )),
+        None => None,
+    };
+    let for_store = stored.as_ref().map(|(k, r)| (k.as_str(), r.as_str()));
+    sync::commit_frame(state, session, &mut st, &step, &tokens, for_store).await?;
+    st.push_frame(tokens, state.engine().info().history_frames);
+    st.next_index += 1;
+    st.last_frame = Some((frame, res.output.best.clone()));
+    st.last_reply = stored;
+    drop(st);
+    Ok(reply)
 }

@@ -37,6 +37,24 @@ pub struct Metrics {
     /// their client had gone (`abandoned`) or their deadline had passed
     /// (`deadline`).
     pub jobs_skipped: IntCounterVec,
+    /// `trackvla_store_seconds{op}`: shared session store round trips.
+    pub store_seconds: HistogramVec,
+    /// `trackvla_store_errors_total{op}`: store calls that failed.
+    pub store_errors: IntCounterVec,
+    /// `trackvla_store_degraded`: 1 while the store is unreachable or
+    /// frames answered meanwhile are not yet written back.
+    pub store_degraded: IntGauge,
+    /// `trackvla_session_cache_total{result}`: frames and reads whose cached
+    /// session was current (`hit`) or had to be (re)loaded (`miss`).
+    pub session_cache: IntCounterVec,
+    /// `trackvla_sessions_loaded_total`: sessions loaded from the store
+    /// (first use here, or after another replica changed them).
+    pub sessions_loaded: IntCounter,
+    /// `trackvla_store_write_backs_total{result}`: sessions answered while
+    /// the store was unreachable, written back (`ok`), refused because
+    /// another replica changed them meanwhile (`conflict`), or retried later
+    /// (`failed`).
+    pub store_write_backs: IntCounterVec,
 }
 
 impl Metrics {
@@ -91,6 +109,58 @@ impl Metrics {
             ),
             &["reason"],
         )?;
+        let store_seconds = HistogramVec::new(
+            HistogramOpts::new(
+                "trackvla_store_seconds",
+                "Shared session store round trips by operation",
+            )
+            .buckets(vec![
+                0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5,
+                1.0,
+            ]),
+            &["op"],
+        )?;
+        let store_errors = IntCounterVec::new(
+            Opts::new(
+                "trackvla_store_errors_total",
+                "Shared session store calls that failed, by operation",
+            ),
+            &["op"],
+        )?;
+        let store_degraded = IntGauge::new(
+            "trackvla_store_degraded",
+            "1 while the session store is unreachable or write-backs are pending",
+        )?;
+        let session_cache = IntCounterVec::new(
+            Opts::new(
+                "trackvla_session_cache_total",
+                "Uses of a cached session: current (hit) or (re)loaded from the store (miss)",
+            ),
+            &["result"],
+        )?;
+        let sessions_loaded = IntCounter::new(
+            "trackvla_sessions_loaded_total",
+            "Sessions loaded from the shared store",
+        )?;
+        let store_write_backs = IntCounterVec::new(
+            Opts::new(
+                "trackvla_store_write_backs_total",
+                "Sessions answered while the store was unreachable, written back (ok), refused (conflict) or retried (failed)",
+            ),
+            &["result"],
+        )?;
+        for r in ["hit", "miss"] {
+            let _ = session_cache.with_label_values(&[r]);
+        }
+        for r in ["ok", "conflict", "failed"] {
+            let _ = store_write_backs.with_label_values(&[r]);
+        }
+        registry.register(Box::new(store_seconds.clone()))?;
+        registry.register(Box::new(store_errors.clone()))?;
+        registry.register(Box::new(store_degraded.clone()))?;
+        registry.register(Box::new(session_cache.clone()))?;
+        registry.register(Box::new(sessions_loaded.clone()))?;
+        registry.register(Box::new(store_write_backs.clone()))?;
         registry.register(Box::new(jobs_skipped.clone()))?;
         for r in ["abandoned", "deadline"] {
             let _ = jobs_skipped.with_label_values(&[r]);
@@ -120,6 +190,12 @@ impl Metrics {
             refusals,
             connections,
             jobs_skipped,
+            store_seconds,
+            store_errors,
+            store_degraded,
+            session_cache,
+            sessions_loaded,
+            store_write_backs,
         })
     }
 

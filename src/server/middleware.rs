@@ -173,6 +173,26 @@ pub(super) async fn count_request(
     resp
 }
 
+/// The header naming the replica that answered (`--replica-id`).
+pub const REPLICA_HEADER: &str = "x-trackvla-replica";
+
+/// Names this replica on every response, so operators and tests behind a
+/// balancer can see who answered.
+pub(super) async fn name_replica(
+    State(state): State<AppState>,
+    req: Request,
+    next: Next,
+) -> Response {
+    let mut resp = next.run(req).await;
+    let id = &state.config().replica_id;
+    if !id.is_empty() {
+        if let Ok(v) = HeaderValue::from_str(id) {
+            resp.headers_mut().insert(REPLICA_HEADER, v);
+        }
+    }
+    resp
+}
+
 /// A handler that panicked: 500 `internal`, logged; the connection and the
 /// server carry on.
 pub(super) fn panic_reply(err: Box<dyn Any + Send + 'static>) -> Response {

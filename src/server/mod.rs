@@ -26,6 +26,7 @@ mod middleware;
 pub mod overlay;
 pub mod rate;
 pub mod routes;
+pub(crate) mod sync;
 pub mod ws;
 
 use std::future::Future;
@@ -94,6 +95,12 @@ pub struct ServerConfig {
     pub session_rate: Rate,
     /// Failed authentications per client address; beyond it, 429.
     pub auth_failure_rate: Rate,
+    /// The fleet's shared session store; `None`: sessions live in this
+    /// process only.
+    pub store: Option<crate::store::StoreConfig>,
+    /// This replica's name, sent as `X-Trackvla-Replica` on every response
+    /// (empty: no header).
+    pub replica_id: String,
     pub engine: EngineConfig,
 }
 
@@ -125,6 +132,8 @@ impl Default for ServerConfig {
                 per_minute: 10,
                 burst: 10,
             },
+            store: None,
+            replica_id: String::new(),
             engine: EngineConfig::default(),
         }
     }
@@ -149,6 +158,8 @@ struct Shared {
     /// Open WebSocket streams; [`run`] waits for them to finish.
     streams: AtomicUsize,
     started: Instant,
+    /// The link to the shared session store, when there is one.
+    fleet: Option<sync::Fleet>,
 }
 
 /// Counts an open stream until dropped.
@@ -174,6 +185,10 @@ impl AppState {
         let mut sessions = SessionStore::new(config.session_ttl, config.max_sessions);
         sessions.max_queued_frames = config.max_queued_frames.max(1);
         let (shutdown_tx, _) = watch::channel(false);
+        let fleet = match &config.store {
+            Some(c) => Some(sync::Fleet::new(crate::store::Store::connect(c.clone())?)),
+            None => None,
+        };
         Ok(Self {
             inner: Arc::new(Shared {
                 decode_gate: Arc::new(Semaphore::new(config.max_decodes.max(1))),
@@ -187,6 +202,7 @@ impl AppState {
                 shutdown_tx,
                 streams: AtomicUsize::new(0),
                 started: Instant::now(),
+                fleet,
             }),
         })
     }
@@ -201,6 +217,14 @@ impl AppState {
     }
     pub fn metrics(&self) -> &Metrics {
         &self.inner.metrics
+    }
+    pub(crate) fn fleet(&self) -> Option<&sync::Fleet> {
+        self.inner.fleet.as_ref()
+    }
+    /// Why this replica cannot serve every session as usual (the shared
+    /// store is unreachable, or write-backs are pending); `None` when it can.
+    pub fn degraded(&self) -> Option<String> {
+        self.fleet().and_then(sync::Fleet::degraded)
     }
     /// Waits for a decode permit (`--max-decodes`); move it into the task
     /// that decodes.
@@ -315,6 +339,10 @@ pub fn app(state: AppState) -> Router {
         .layer(tower_http::catch_panic::CatchPanicLayer::custom(
             middleware::panic_reply,
         ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            middleware::name_replica,
+        ))
         .with_state(state)
 }
 
@@ -347,10 +375,12 @@ pub async fn run(
             }
         })
     };
+    let fleet = tokio::spawn(sync::maintain(state.clone()));
     let connections = conn::accept(listener, state.clone(), shutdown).await;
     tracing::info!("shutting down: finishing work in flight");
     state.begin_shutdown();
     sweeper.abort();
+    fleet.abort();
     let drain = {
         let state = state.clone();
         async move {

@@ -23,22 +23,32 @@ use crate::engine::{TrackJob, VqaJob};
 use crate::model::preprocess::decode_image;
 use crate::model::Noise;
 use crate::protocol::{CreateSessionReply, CreateSessionRequest, TrackReply, VqaReply, VqaRequest};
-use crate::session::{Session, SessionError};
+use crate::session::Session;
 
 use crate::elapsed_ms as ms;
 
 /// `GET /healthz`: liveness plus what is loaded; 503 "unhealthy" once an
-/// engine worker thread has died.
+/// engine worker thread has died; "degraded" (still 200: it serves what it
+/// can) while the shared session store is unreachable, with the reason.
 pub async fn healthz(State(state): State<AppState>) -> (StatusCode, Json<serde_json::Value>) {
     let m = state.engine().info();
-    let (code, status) = match state.engine().healthy() {
-        true => (StatusCode::OK, "ok"),
-        false => (StatusCode::SERVICE_UNAVAILABLE, "unhealthy"),
+    let degraded = state.degraded();
+    let (code, status) = match (state.engine().healthy(), &degraded) {
+        (false, _) => (StatusCode::SERVICE_UNAVAILABLE, "unhealthy"),
+        (true, Some(_)) => (StatusCode::OK, "degraded"),
+        (true, None) => (StatusCode::OK, "ok"),
+    };
+    let store = match state.config().store {
+        Some(_) => "redis",
+        None => "memory",
     };
     (
         code,
         Json(json!({
             "status": status,
+            "reason": degraded,
+            "session_store": store,
+            "replica": state.config().replica_id,
             "can_track": m.can_track,
             "history_frames": m.history_frames,
             "device": m.device,
@@ -104,28 +114,7 @@ pub async fn create_session(
     } else {
         Noise::Seed(req.seed.unwrap_or(0))
     };
-    let s = state
-        .sessions()
-        .create(req.instruction, noise)
-        .map_err(|e| match e {
-            // Every session has a stream or a frame in flight: none can expire
-            // before a stream goes quiet (the idle timeout) and then idles a TTL.
-            SessionError::Full {
-                all_in_use: true,
-                max,
-                ..
-            } => {
-                let wait = state.config().ws_idle_timeout + state.config().session_ttl;
-                let secs = wait.as_secs_f64().ceil() as u64;
-                ApiError::new(
-                    StatusCode::SERVICE_UNAVAILABLE,
-                    "session_limit",
-                    format!("all {max} sessions are in use (open streams or frames in flight); none can expire within {secs} s; delete one or retry then"),
-                )
-                .with_retry_after(secs)
-            }
-            e => ApiError::from(e),
-        })?;
+    let s = super::sync::create(&state, req.instruction, noise).await?;
     tracing::info!(session = %s.id, "session created");
     Ok((
         StatusCode::CREATED,
@@ -141,7 +130,7 @@ pub async fn delete_session(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    if state.sessions().remove(&id) {
+    if super::sync::delete(&state, &id).await? {
         tracing::info!(session = %id, "session deleted");
         Ok(StatusCode::NO_CONTENT)
     } else {
@@ -149,22 +138,45 @@ pub async fn delete_session(
     }
 }
 
-fn session(state: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
-    state
-        .sessions()
-        .get(id)
-        .ok_or_else(|| ApiError::session_not_found(id))
+/// The session `id`, here or (with a shared store) loaded from the store.
+async fn session(state: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
+    super::sync::find(state, id).await
 }
 
 /// `POST /v1/sessions/{id}/frames`, body = one JPEG or PNG → [`TrackReply`].
+/// With `Idempotency-Key: K`, a frame retried with the key of the session's
+/// last answered frame gets that frame's reply again and is not counted twice.
 pub async fn post_frame(
     State(state): State<AppState>,
     Path(id): Path<String>,
+    headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<TrackReply>, ApiError> {
     let body = body?;
-    let s = session(&state, &id)?;
-    Ok(Json(session_frame(&state, &s, body, None).await?))
+    let key = idempotency_key(&headers)?;
+    let s = session(&state, &id).await?;
+    Ok(Json(session_frame(&state, &s, body, None, key).await?))
+}
+
+/// Longest accepted `Idempotency-Key`.
+const MAX_IDEMPOTENCY_KEY: usize = 128;
+
+/// The `Idempotency-Key` header: visible ASCII, at most 128 bytes.
+fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
+    let Some(v) = headers.get("idempotency-key") else {
+        return Ok(None);
+    };
+    let bad = || {
+        ApiError::bad_request(
+            "invalid_input",
+            format!("Idempotency-Key must be 1–{MAX_IDEMPOTENCY_KEY} visible ASCII characters"),
+        )
+    };
+    let k = v.to_str().map_err(|_| bad())?.trim();
+    if k.is_empty() || k.len() > MAX_IDEMPOTENCY_KEY || !k.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(bad());
+    }
+    Ok(Some(k.to_string()))
 }
 
 /// `POST /v1/sessions/{id}/vqa` {"question"} → {"answer"} over the session's
@@ -176,10 +188,14 @@ pub async fn session_vqa(
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Json<VqaReply>, ApiError> {
     let req: VqaRequest = json_body(&headers, &body?)?;
-    let s = session(&state, &id)?;
+    let s = session(&state, &id).await?;
     check_text(&state, req.question.clone(), TextKind::Question).await?;
     let _active = s.activate();
-    let history = s.state.lock().await.history.iter().cloned().collect();
+    let history = {
+        let mut st = s.state.lock().await;
+        super::sync::refresh(&state, &s, &mut st).await?;
+        st.history.iter().cloned().collect()
+    };
     state.check_queue_room()?;
     let start = Instant::now();
     let out = state
@@ -203,7 +219,7 @@ pub async fn latest_frame_png(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let s = session(&state, &id)?;
+    let s = session(&state, &id).await?;
     let last = s.state.lock().await.last_frame.clone();
     let Some((frame, waypoints)) = last else {
         return Err(ApiError::new(
@@ -239,7 +255,7 @@ pub async fn stream(
     slot: Option<Extension<super::conn::Slot>>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
-    let s = session(&state, &id)?;
+    let s = session(&state, &id).await?;
     let ws = ws.map_err(|r| {
         ApiError::new(
             r.status(),

@@ -182,8 +182,13 @@ where
                 }
             }
             if let Some(instruction) = p.instruction {
-                match check_text(&state, instruction.clone(), TextKind::Instruction).await {
-                    Ok(()) => session.state.lock().await.instruction = instruction,
+                let changed =
+                    match check_text(&state, instruction.clone(), TextKind::Instruction).await {
+                        Ok(()) => super::sync::set_instruction(&state, &session, instruction).await,
+                        Err(e) => Err(e),
+                    };
+                match changed {
+                    Ok(()) => {}
                     Err(e) => {
                         state.metrics().refused(e.code);
                         if send_json(&mut sink, &e.body(), idle).await.is_err() {
@@ -196,7 +201,7 @@ where
                 state.metrics().dropped_frames.inc_by(p.dropped);
                 // Keep pinging while the frame is processed, so a client that
                 // waits for a slow answer is not taken for a silent one.
-                let step = session_frame(&state, &session, frame, Some(p.dropped));
+                let step = session_frame(&state, &session, frame, Some(p.dropped), None);
                 tokio::pin!(step);
                 let result = loop {
                     tokio::select! {
