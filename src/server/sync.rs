@@ -167,9 +167,10 @@ pub(crate) async fn create(
     .map_err(|e| unavailable(&e))?;
     match made {
         Created::Yes => {
+            // Not `answered_here`: only a frame answered here makes this copy
+            // the one to trust while the store is unreachable.
             let mut st = st;
             st.version = 1;
-            st.answered_here = true;
             Ok(state.sessions().insert(&id, st))
         }
         Created::Full { retry_after } => Err(ApiError::from(SessionError::Full {

@@ -150,7 +150,10 @@ for i = 11, #ARGV do redis.call('RPUSH', KEYS[2], ARGV[i]) end
 redis.call('HSETNX', KEYS[1], 'created_ms', ARGV[7])
 redis.call('HSET', KEYS[1], 'instruction', ARGV[4], 'noise', ARGV[5], 'next_index', ARGV[6],
   'last_seen_ms', ARGV[2], 'idem_key', ARGV[8], 'idem_reply', ARGV[9])
-local v = redis.call('HINCRBY', KEYS[1], 'version', 1)
+-- From the version the replica saw, not the stored one: a store that lost
+-- its data (restarted empty) must not hand out versions a stale copy holds.
+local v = tonumber(ARGV[10]) + 1
+redis.call('HSET', KEYS[1], 'version', v)
 redis.call('PEXPIRE', KEYS[1], ARGV[3])
 if #ARGV >= 11 then redis.call('PEXPIRE', KEYS[2], ARGV[3]) end
 redis.call('ZADD', KEYS[4], ARGV[2], ARGV[1])

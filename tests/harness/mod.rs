@@ -3,6 +3,8 @@
 //! and helpers for frames, forms and expected errors.
 #![allow(dead_code)]
 
+pub mod fleet;
+
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;

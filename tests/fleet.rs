@@ -1,0 +1,374 @@
+//! A fleet on real parts: a private redis and several replicas (in this
+//! process, sharing one model, or `trackvla serve` children), checked
+//! against a single in-memory server on the same frames.
+//!
+//! Needs `redis-server` (Debian package `redis-server`); the tests fail,
+//! never skip, without it.
+
+mod harness;
+
+use std::time::Duration;
+
+use harness::fleet::Redis;
+use harness::*;
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+use trackvla::protocol::TrackReply;
+use trackvla::server::ServerConfig;
+use trackvla::store::StoreConfig;
+
+/// Waypoint tolerance between replicas and the single server (m / rad).
+const TOL: f32 = 1e-4;
+
+fn store_config(redis: &Redis) -> StoreConfig {
+    let dir = root().join("weights/tiny");
+    StoreConfig {
+        url: redis.url(),
+        namespace: trackvla::model::fingerprint(
+            &dir.display().to_string(),
+            candle_core::DType::F32,
+            None,
+            0,
+        )
+        .unwrap(),
+        ttl: Duration::from_secs(300),
+        max_sessions: 64,
+        window: model().config.history_frames,
+        lease: Duration::from_secs(3),
+        timeout: Duration::from_millis(300),
+    }
+}
+
+/// An in-process replica named `name` on the store.
+async fn replica(redis: &Redis, name: &str) -> Server {
+    Server::start(ServerConfig {
+        store: Some(store_config(redis)),
+        replica_id: name.into(),
+        ..ServerConfig::default()
+    })
+    .await
+}
+
+fn session_body() -> Value {
+    json!({"instruction": INSTRUCTION, "zero_noise": true})
+}
+
+/// The replies of one in-memory server to `frames`, in order.
+async fn reference(frames: &[Vec<u8>]) -> Vec<TrackReply> {
+    let s = Server::default().await;
+    let id = s.session(session_body()).await;
+    let mut out = Vec::new();
+    for f in frames {
+        out.push(s.good_frame(&id, f.clone()).await);
+    }
+    out
+}
+
+fn frames(n: u32) -> Vec<Vec<u8>> {
+    (0..n).map(jpeg).collect()
+}
+
+fn assert_same(got: &TrackReply, want: &TrackReply, what: &str) {
+    assert_eq!(got.frame_index, want.frame_index, "{what}: frame index");
+    assert_eq!(got.anchor, want.anchor, "{what}: anchor");
+    for (a, b) in got
+        .waypoints
+        .iter()
+        .flatten()
+        .zip(want.waypoints.iter().flatten())
+    {
+        assert!((a - b).abs() <= TOL, "{what}: waypoint {a} vs {b}");
+    }
+}
+
+async fn post(
+    http: &reqwest::Client,
+    base: &str,
+    id: &str,
+    frame: Vec<u8>,
+    key: Option<&str>,
+) -> reqwest::Response {
+    let mut req = http
+        .post(format!("{base}/v1/sessions/{id}/frames"))
+        .body(frame);
+    if let Some(k) = key {
+        req = req.header("idempotency-key", k);
+    }
+    req.send().await.unwrap()
+}
+
+async fn reply(r: reqwest::Response) -> (String, TrackReply) {
+    let status = r.status();
+    let replica = r
+        .headers()
+        .get("x-trackvla-replica")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    let text = r.text().await.unwrap();
+    assert_eq!(status, StatusCode::OK, "{text}");
+    (replica, serde_json::from_str(&text).unwrap())
+}
+
+async fn health(s: &Server) -> Value {
+    s.http
+        .get(s.url("/healthz"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn any_replica_answers_any_frame_exactly_as_one_server() {
+    let frames = frames(40);
+    let want = reference(&frames).await;
+    let redis = Redis::start();
+    let reps = [
+        replica(&redis, "a").await,
+        replica(&redis, "b").await,
+        replica(&redis, "c").await,
+    ];
+    let id = reps[0].session(session_body()).await;
+    let mut seen = std::collections::HashSet::new();
+    for (i, f) in frames.iter().enumerate() {
+        // Round robin, with runs on one replica (cache hits) in between.
+        let r = &reps[(i / 3 + i) % 3];
+        let (who, got) = reply(post(&r.http, &r.base, &id, f.clone(), None).await).await;
+        seen.insert(who);
+        assert_same(&got, &want[i], &format!("frame {i}"));
+    }
+    assert_eq!(seen.len(), 3, "every replica answered: {seen:?}");
+    let m = reps[1].metrics().await;
+    assert!(m.contains("trackvla_sessions_loaded_total"), "{m}");
+    let hits = metric(&m, "trackvla_session_cache_total{result=\"hit\"}");
+    let misses = metric(&m, "trackvla_session_cache_total{result=\"miss\"}");
+    assert!(hits > 0.0 && misses > 0.0, "b had hits and misses: {m}");
+}
+
+/// The value of the sample named exactly `name` in a metrics page.
+fn metric(page: &str, name: &str) -> f64 {
+    page.lines()
+        .find_map(|l| l.strip_prefix(name).and_then(|v| v.trim().parse().ok()))
+        .unwrap_or_else(|| panic!("no {name} in:\n{page}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_retried_frame_is_answered_again_not_counted_twice() {
+    let frames = frames(3);
+    let want = reference(&frames).await;
+    let redis = Redis::start();
+    let (a, b) = (replica(&redis, "a").await, replica(&redis, "b").await);
+    let id = a.session(session_body()).await;
+    let (_, r0) = reply(post(&a.http, &a.base, &id, frames[0].clone(), Some("f0")).await).await;
+    // The robot did not get the reply (say A died after answering) and sends
+    // the same frame, same key, through another replica.
+    let (who, again) =
+        reply(post(&b.http, &b.base, &id, frames[0].clone(), Some("f0")).await).await;
+    assert_eq!(who, "b");
+    assert_eq!(again, r0, "the stored reply, whole");
+    let (_, r1) = reply(post(&b.http, &b.base, &id, frames[1].clone(), Some("f1")).await).await;
+    assert_same(&r1, &want[1], "next frame after the retry");
+    let (_, r2) = reply(post(&a.http, &a.base, &id, frames[2].clone(), None).await).await;
+    assert_same(&r2, &want[2], "a frame without a key");
+    // One server alone honours keys too.
+    let one = Server::default().await;
+    let id = one.session(session_body()).await;
+    let (_, x) = reply(post(&one.http, &one.base, &id, frames[0].clone(), Some("k")).await).await;
+    let (_, y) = reply(post(&one.http, &one.base, &id, frames[0].clone(), Some("k")).await).await;
+    assert_eq!(x, y);
+    let (_, z) = reply(post(&one.http, &one.base, &id, frames[1].clone(), Some("k2")).await).await;
+    assert_same(&z, &want[1], "single server after a retry");
+    let bad = post(
+        &one.http,
+        &one.base,
+        &id,
+        frames[1].clone(),
+        Some(&"x".repeat(200)),
+    )
+    .await;
+    expect_error(bad, StatusCode::BAD_REQUEST, "invalid_input").await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_frames_on_two_replicas_get_unique_ordered_indices() {
+    let frames = frames(12);
+    let redis = Redis::start();
+    let (a, b) = (replica(&redis, "a").await, replica(&redis, "b").await);
+    let id = a.session(session_body()).await;
+    let mut tasks = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        let (http, base) = if i % 2 == 0 {
+            (a.http.clone(), a.base.clone())
+        } else {
+            (b.http.clone(), b.base.clone())
+        };
+        let (id, f) = (id.clone(), f.clone());
+        tasks.push(tokio::spawn(async move {
+            let r = post(&http, &base, &id, f, None).await;
+            let status = r.status();
+            let text = r.text().await.unwrap();
+            (i, status, text)
+        }));
+    }
+    let mut answered = Vec::new();
+    for t in tasks {
+        let (i, status, text) = t.await.unwrap();
+        match status {
+            StatusCode::OK => {
+                let r: TrackReply = serde_json::from_str(&text).unwrap();
+                answered.push((r.frame_index, i, r));
+            }
+            // Each replica holds at most two of a session's frames at once.
+            StatusCode::SERVICE_UNAVAILABLE => assert!(text.contains("session_busy"), "{text}"),
+            s => panic!("frame {i}: {s} {text}"),
+        }
+    }
+    answered.sort_by_key(|(idx, _, _)| *idx);
+    let idx: Vec<u64> = answered.iter().map(|(x, _, _)| *x).collect();
+    assert_eq!(
+        idx,
+        (0..answered.len() as u64).collect::<Vec<_>>(),
+        "unique, gap-free"
+    );
+    assert!(answered.len() >= 4, "most frames answered: {idx:?}");
+    // Each frame saw the history through the frame before it: one server
+    // fed the frames in index order answers the same.
+    let order: Vec<Vec<u8>> = answered
+        .iter()
+        .map(|(_, i, _)| frames[*i].clone())
+        .collect();
+    let want = reference(&order).await;
+    for ((_, i, got), w) in answered.iter().zip(&want) {
+        assert_same(got, w, &format!("frame {i}"));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn instruction_changed_on_one_replica_is_used_by_the_next_frame_on_another() {
+    use futures_util::SinkExt;
+    use tokio_tungstenite::tungstenite::Message;
+    let frames = frames(3);
+    let other = "follow the woman with the umbrella";
+    let change = Message::Text(json!({ "instruction": other }).to_string().into());
+    // Reference: the same steps on one server.
+    let one = Server::default().await;
+    let rid = one.session(session_body()).await;
+    let mut want = vec![one.good_frame(&rid, frames[0].clone()).await];
+    let mut ws = ws_open(&one.ws_base, &rid).await;
+    ws.send(change.clone()).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    want.push(one.good_frame(&rid, frames[1].clone()).await);
+    ws.send(Message::Binary(frames[2].clone().into()))
+        .await
+        .unwrap();
+    want.push(serde_json::from_value(next_reply(&mut ws).await).unwrap());
+    let plain = reference(&frames).await;
+    assert!(
+        (want[1].score - plain[1].score).abs() > 1e-6,
+        "the instruction changes the answer, so the check below can fail"
+    );
+
+    let redis = Redis::start();
+    let (a, b) = (replica(&redis, "a").await, replica(&redis, "b").await);
+    let id = a.session(session_body()).await;
+    let (_, r0) = reply(post(&b.http, &b.base, &id, frames[0].clone(), None).await).await;
+    assert_same(&r0, &want[0], "frame 0 on b");
+    // The change on a, with no frame there: b's next frame uses it.
+    let mut ws = ws_open(&a.ws_base, &id).await;
+    ws.send(change).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (_, r1) = reply(post(&b.http, &b.base, &id, frames[1].clone(), None).await).await;
+    assert_same(&r1, &want[1], "frame 1 on b after the change on a");
+    assert!((r1.score - want[1].score).abs() <= TOL);
+    // And a's stream goes on from b's frame.
+    ws.send(Message::Binary(frames[2].clone().into()))
+        .await
+        .unwrap();
+    let r2: TrackReply = serde_json::from_value(next_reply(&mut ws).await).unwrap();
+    assert_same(&r2, &want[2], "frame 2 on a's stream");
+}
+
+async fn ws_open(ws_base: &str, id: &str) -> Ws {
+    let url = format!("{ws_base}/v1/sessions/{id}/stream");
+    tokio_tungstenite::connect_async(url.as_str())
+        .await
+        .unwrap()
+        .0
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn with_the_store_down_a_replica_serves_its_sessions_and_writes_them_back() {
+    let frames = frames(8);
+    let want = reference(&frames).await;
+    let mut redis = Redis::start();
+    let (a, b) = (replica(&redis, "a").await, replica(&redis, "b").await);
+    let id = a.session(session_body()).await;
+    let other = a.session(session_body()).await;
+    for i in 0..3 {
+        let (_, r) = reply(post(&a.http, &a.base, &id, frames[i].clone(), None).await).await;
+        assert_same(&r, &want[i], &format!("frame {i}"));
+    }
+    // a created `other`, b answered its frame: b holds it fresh, a does not.
+    let (_, o0) = reply(post(&b.http, &b.base, &other, frames[0].clone(), None).await).await;
+    assert_same(&o0, &want[0], "other, frame 0");
+    redis.stop();
+    // a answered `id` last: it goes on, indices continuing.
+    for i in 3..6 {
+        let (_, r) = reply(post(&a.http, &a.base, &id, frames[i].clone(), None).await).await;
+        assert_same(&r, &want[i], &format!("frame {i} with the store down"));
+    }
+    let h = health(&a).await;
+    assert_eq!(h["status"], "degraded", "{h}");
+    assert!(h["reason"].as_str().unwrap_or("").contains("store"), "{h}");
+    // b cannot know `id` is current; a does not hold `other` fresh: 503, not 404.
+    let r = post(&b.http, &b.base, &id, frames[6].clone(), None).await;
+    assert!(r.headers().contains_key("retry-after"));
+    expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "store_unavailable").await;
+    let r = post(&a.http, &a.base, &other, frames[1].clone(), None).await;
+    expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "store_unavailable").await;
+    let (_, o1) = reply(post(&b.http, &b.base, &other, frames[1].clone(), None).await).await;
+    assert_same(&o1, &want[1], "other, frame 1 on b with the store down");
+    let r = a
+        .http
+        .post(a.url("/v1/sessions"))
+        .json(&session_body())
+        .send()
+        .await
+        .unwrap();
+    expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "store_unavailable").await;
+    // The store is back (empty: it kept nothing on disk); a writes `id` back.
+    redis.start_again();
+    wait_ok(&a).await;
+    let m = a.metrics().await;
+    assert!(
+        metric(&m, "trackvla_store_write_backs_total{result=\"ok\"}") >= 1.0,
+        "{m}"
+    );
+    assert!(m.contains("trackvla_store_errors_total{op="), "{m}");
+    // Each answers the other's session with the history kept meanwhile.
+    for i in 6..8 {
+        let (_, r) = reply(post(&b.http, &b.base, &id, frames[i].clone(), None).await).await;
+        assert_same(
+            &r,
+            &want[i],
+            &format!("frame {i} on b after the write-back"),
+        );
+    }
+    wait_ok(&b).await;
+    let (_, o2) = reply(post(&a.http, &a.base, &other, frames[2].clone(), None).await).await;
+    assert_same(&o2, &want[2], "other, frame 2 on a after b's write-back");
+}
+
+/// Waits until `s` is no longer degraded (the store back, write-backs done).
+async fn wait_ok(s: &Server) {
+    for _ in 0..100 {
+        if health(s).await["status"] == "ok" {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    panic!("{} still degraded: {}", s.base, health(s).await);
+}
