@@ -372,3 +372,87 @@ async fn wait_ok(s: &Server) {
     }
     panic!("{} still degraded: {}", s.base, health(s).await);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_store_password_works_and_never_shows() {
+    const PW: &str = "s3cret-store-pw";
+    let redis = Redis::with_password(PW);
+    let url = redis.url();
+    let envs = [("TRACKVLA_SESSION_STORE", url.as_str())];
+    let a = spawn_serve(&["--replica-id", "a"], &envs).await;
+    let http = reqwest::Client::new();
+    let base = format!("http://{}", a.addr);
+    let r = http
+        .post(format!("{base}/v1/sessions"))
+        .json(&session_body())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.headers()["x-trackvla-replica"], "a");
+    let r = created(r).await;
+    let id = r["session_id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let (_, first) = reply(post(&http, &base, &id, jpeg(0), None).await).await;
+    assert_eq!(first.frame_index, 0);
+    let health: Value = http.get(format!("{base}/healthz")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(health["session_store"], "redis");
+    let metrics = http.get(format!("{base}/metrics")).send().await.unwrap().text().await.unwrap();
+    // A wrong password: the replica starts degraded and says so, still without the secret.
+    let wrong = url.replace(PW, "not-the-password");
+    let b = spawn_serve(&[], &[("TRACKVLA_SESSION_STORE", wrong.as_str())]).await;
+    let bbase = format!("http://{}", b.addr);
+    let r = http.post(format!("{bbase}/v1/sessions")).json(&session_body()).send().await.unwrap();
+    expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "store_unavailable").await;
+    let bh: Value = http.get(format!("{bbase}/healthz")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(bh["status"], "degraded", "{bh}");
+    let help = std::process::Command::new(env!("CARGO_BIN_EXE_trackvla"))
+        .args(["serve", "--help"])
+        .env("TRACKVLA_SESSION_STORE", &url)
+        .output()
+        .unwrap();
+    let help = String::from_utf8_lossy(&help.stdout).to_string();
+    assert!(help.contains("--session-store"), "{help}");
+    for (what, text) in [
+        ("log", a.log()),
+        ("other log", b.log()),
+        ("metrics", metrics),
+        ("health", bh.to_string()),
+        ("help", help),
+    ] {
+        assert!(!text.contains(PW) && !text.contains("not-the-password"), "{what} shows the password:\n{text}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn replicas_of_different_models_do_not_share_sessions() {
+    let redis = Redis::start();
+    let url = redis.url();
+    let envs = [("TRACKVLA_SESSION_STORE", url.as_str())];
+    let f32_replica = spawn_serve(&[], &envs).await;
+    let f16_replica = spawn_serve(&["--dtype", "f16"], &envs).await;
+    let http = reqwest::Client::new();
+    let id = {
+        let r = http
+            .post(format!("http://{}/v1/sessions", f32_replica.addr))
+            .json(&session_body())
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::CREATED);
+        r.json::<Value>().await.unwrap()["session_id"].as_str().unwrap().to_string()
+    };
+    let r = post(&http, &format!("http://{}", f16_replica.addr), &id, jpeg(0), None).await;
+    expect_error(r, StatusCode::NOT_FOUND, "session_not_found").await;
+    let (_, ok) = reply(post(&http, &format!("http://{}", f32_replica.addr), &id, jpeg(0), None).await).await;
+    assert_eq!(ok.frame_index, 0);
+}
+
+/// Asserts a 201 (showing the body otherwise) and passes the response on.
+async fn created(r: reqwest::Response) -> Value {
+    let status = r.status();
+    let text = r.text().await.unwrap();
+    assert_eq!(status, StatusCode::CREATED, "{text}");
+    serde_json::from_str(&text).unwrap()
+}

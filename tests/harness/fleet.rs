@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 /// stopped on drop.
 pub struct Redis {
     port: u16,
+    password: Option<String>,
     dir: tempfile::TempDir,
     child: Option<Child>,
 }
@@ -21,8 +22,16 @@ fn free_port() -> u16 {
 
 impl Redis {
     pub fn start() -> Self {
+        Self::start_with(None)
+    }
+    /// One that wants `AUTH password`.
+    pub fn with_password(password: &str) -> Self {
+        Self::start_with(Some(password.to_string()))
+    }
+    fn start_with(password: Option<String>) -> Self {
         let mut r = Self {
             port: free_port(),
+            password,
             dir: tempfile::tempdir().expect("temp dir"),
             child: None,
         };
@@ -30,11 +39,21 @@ impl Redis {
         r
     }
     pub fn url(&self) -> String {
-        format!("redis://127.0.0.1:{}/", self.port)
+        match &self.password {
+            Some(p) => format!("redis://:{p}@127.0.0.1:{}/", self.port),
+            None => format!("redis://127.0.0.1:{}/", self.port),
+        }
+    }
+    pub fn port(&self) -> u16 {
+        self.port
     }
     /// Starts it again on the same port (empty: it keeps nothing on disk).
     pub fn start_again(&mut self) {
-        let child = Command::new("redis-server")
+        let mut cmd = Command::new("redis-server");
+        if let Some(p) = &self.password {
+            cmd.args(["--requirepass", p]);
+        }
+        let child = cmd
             .args([
                 "--port",
                 &self.port.to_string(),
