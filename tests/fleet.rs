@@ -390,22 +390,45 @@ async fn the_store_password_works_and_never_shows() {
         .unwrap();
     assert_eq!(r.headers()["x-trackvla-replica"], "a");
     let r = created(r).await;
-    let id = r["session_id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = r["session_id"].as_str().unwrap().to_string();
     let (_, first) = reply(post(&http, &base, &id, jpeg(0), None).await).await;
     assert_eq!(first.frame_index, 0);
-    let health: Value = http.get(format!("{base}/healthz")).send().await.unwrap().json().await.unwrap();
+    let health: Value = http
+        .get(format!("{base}/healthz"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(health["session_store"], "redis");
-    let metrics = http.get(format!("{base}/metrics")).send().await.unwrap().text().await.unwrap();
+    let metrics = http
+        .get(format!("{base}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
     // A wrong password: the replica starts degraded and says so, still without the secret.
     let wrong = url.replace(PW, "not-the-password");
     let b = spawn_serve(&[], &[("TRACKVLA_SESSION_STORE", wrong.as_str())]).await;
     let bbase = format!("http://{}", b.addr);
-    let r = http.post(format!("{bbase}/v1/sessions")).json(&session_body()).send().await.unwrap();
+    let r = http
+        .post(format!("{bbase}/v1/sessions"))
+        .json(&session_body())
+        .send()
+        .await
+        .unwrap();
     expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "store_unavailable").await;
-    let bh: Value = http.get(format!("{bbase}/healthz")).send().await.unwrap().json().await.unwrap();
+    let bh: Value = http
+        .get(format!("{bbase}/healthz"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
     assert_eq!(bh["status"], "degraded", "{bh}");
     let help = std::process::Command::new(env!("CARGO_BIN_EXE_trackvla"))
         .args(["serve", "--help"])
@@ -421,7 +444,10 @@ async fn the_store_password_works_and_never_shows() {
         ("health", bh.to_string()),
         ("help", help),
     ] {
-        assert!(!text.contains(PW) && !text.contains("not-the-password"), "{what} shows the password:\n{text}");
+        assert!(
+            !text.contains(PW) && !text.contains("not-the-password"),
+            "{what} shows the password:\n{text}"
+        );
     }
 }
 
@@ -441,11 +467,31 @@ async fn replicas_of_different_models_do_not_share_sessions() {
             .await
             .unwrap();
         assert_eq!(r.status(), StatusCode::CREATED);
-        r.json::<Value>().await.unwrap()["session_id"].as_str().unwrap().to_string()
+        r.json::<Value>().await.unwrap()["session_id"]
+            .as_str()
+            .unwrap()
+            .to_string()
     };
-    let r = post(&http, &format!("http://{}", f16_replica.addr), &id, jpeg(0), None).await;
+    let r = post(
+        &http,
+        &format!("http://{}", f16_replica.addr),
+        &id,
+        jpeg(0),
+        None,
+    )
+    .await;
     expect_error(r, StatusCode::NOT_FOUND, "session_not_found").await;
-    let (_, ok) = reply(post(&http, &format!("http://{}", f32_replica.addr), &id, jpeg(0), None).await).await;
+    let (_, ok) = reply(
+        post(
+            &http,
+            &format!("http://{}", f32_replica.addr),
+            &id,
+            jpeg(0),
+            None,
+        )
+        .await,
+    )
+    .await;
     assert_eq!(ok.frame_index, 0);
 }
 

@@ -141,6 +141,11 @@ pub struct ServeArgs {
     /// (default: the address it listens on, HOST:PORT).
     #[arg(long, env = "TRACKVLA_REPLICA_ID")]
     pub replica_id: Option<String>,
+    /// A reverse proxy (its IP address; repeat, or comma-separated in the
+    /// env) whose `X-Forwarded-For` names the client for the per-address
+    /// rate limits. Requests from other peers are keyed on the peer.
+    #[arg(long, env = "TRACKVLA_TRUSTED_PROXIES", value_delimiter = ',')]
+    pub trusted_proxy: Vec<std::net::IpAddr>,
     /// Longest wait for one reply of the session store, in milliseconds.
     #[arg(long, default_value_t = 500)]
     pub store_timeout_ms: u64,
@@ -246,6 +251,7 @@ impl ServeArgs {
             );
         }
         Ok(ServerConfig {
+            trusted_proxies: self.trusted_proxy.clone(),
             store,
             replica_id: self.replica_id.clone().unwrap_or_default(),
             api_key,

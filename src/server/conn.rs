@@ -120,8 +120,46 @@ async fn refuse(mut stream: TcpStream) {
 }
 
 /// The peer of a request, when it came through [`accept`].
-pub(super) fn peer_ip(req: &axum::extract::Request) -> std::net::IpAddr {
-    ip_of(req.extensions().get::<ConnectInfo<SocketAddr>>().cloned())
+pub(super) fn peer_ip(
+    req: &axum::extract::Request,
+    trusted: &[std::net::IpAddr],
+) -> std::net::IpAddr {
+    client_ip(
+        req.extensions().get::<ConnectInfo<SocketAddr>>().cloned(),
+        req.headers(),
+        trusted,
+    )
+}
+
+/// The client a request is from: the TCP peer, or, when the peer is one of
+/// the `trusted` proxies (`--trusted-proxy`), the rightmost address in
+/// `X-Forwarded-For` that is not itself a trusted proxy (each proxy appends
+/// the address it saw; entries left of it are the client's word, not
+/// trusted). A malformed header falls back to the peer.
+pub(super) fn client_ip(
+    peer: Option<ConnectInfo<SocketAddr>>,
+    headers: &axum::http::HeaderMap,
+    trusted: &[std::net::IpAddr],
+) -> std::net::IpAddr {
+    let ip = ip_of(peer);
+    if !trusted.contains(&ip) {
+        return ip;
+    }
+    let forwarded = headers
+        .get_all("x-forwarded-for")
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .map(str::trim)
+        .collect::<Vec<_>>();
+    for entry in forwarded.iter().rev() {
+        match entry.parse::<std::net::IpAddr>() {
+            Ok(a) if trusted.contains(&a) => continue,
+            Ok(a) => return a,
+            Err(_) => return ip,
+        }
+    }
+    ip
 }
 
 /// The address of a peer; unspecified when the request did not come through
@@ -129,4 +167,36 @@ pub(super) fn peer_ip(req: &axum::extract::Request) -> std::net::IpAddr {
 pub(super) fn ip_of(peer: Option<ConnectInfo<SocketAddr>>) -> std::net::IpAddr {
     peer.map(|c| c.0.ip())
         .unwrap_or(std::net::IpAddr::V4(std::net::Ipv4Addr::UNSPECIFIED))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::http::{HeaderMap, HeaderValue};
+
+    fn peer(ip: &str) -> Option<ConnectInfo<SocketAddr>> {
+        Some(ConnectInfo(SocketAddr::new(ip.parse().expect("ip"), 5000)))
+    }
+
+    #[test]
+    fn forwarded_for_counts_only_from_trusted_proxies() {
+        let proxy: std::net::IpAddr = "10.0.0.2".parse().expect("ip");
+        let mut h = HeaderMap::new();
+        h.insert(
+            "x-forwarded-for",
+            HeaderValue::from_static("6.6.6.6, 192.168.1.7, 10.0.0.2"),
+        );
+        let ip =
+            |p: &str, h: &HeaderMap, t: &[std::net::IpAddr]| client_ip(peer(p), h, t).to_string();
+        // From the proxy: the rightmost untrusted entry (what the proxy saw),
+        // not the spoofable leftmost one.
+        assert_eq!(ip("10.0.0.2", &h, &[proxy]), "192.168.1.7");
+        // From anyone else, or with no proxy trusted, the header is ignored.
+        assert_eq!(ip("192.168.1.9", &h, &[proxy]), "192.168.1.9");
+        assert_eq!(ip("10.0.0.2", &h, &[]), "10.0.0.2");
+        let mut bad = HeaderMap::new();
+        bad.insert("x-forwarded-for", HeaderValue::from_static("junk"));
+        assert_eq!(ip("10.0.0.2", &bad, &[proxy]), "10.0.0.2");
+        assert_eq!(ip("10.0.0.2", &HeaderMap::new(), &[proxy]), "10.0.0.2");
+    }
 }

@@ -51,7 +51,7 @@ pub(super) async fn require_key(
     let Some(key) = &state.config().api_key else {
         return Ok(next.run(req).await);
     };
-    let ip = peer_ip(&req);
+    let ip = peer_ip(&req, &state.config().trusted_proxies);
     if let Some(wait) = state.auth_failures().exhausted(ip) {
         return Err(too_many("failed authentications", wait));
     }

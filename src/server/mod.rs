@@ -95,6 +95,9 @@ pub struct ServerConfig {
     pub session_rate: Rate,
     /// Failed authentications per client address; beyond it, 429.
     pub auth_failure_rate: Rate,
+    /// Reverse proxies whose `X-Forwarded-For` names the client for the
+    /// per-address rate limits (a balancer in front of the fleet).
+    pub trusted_proxies: Vec<std::net::IpAddr>,
     /// The fleet's shared session store; `None`: sessions live in this
     /// process only.
     pub store: Option<crate::store::StoreConfig>,
@@ -132,6 +135,7 @@ impl Default for ServerConfig {
                 per_minute: 10,
                 burst: 10,
             },
+            trusted_proxies: Vec::new(),
             store: None,
             replica_id: String::new(),
             engine: EngineConfig::default(),

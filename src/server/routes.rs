@@ -104,7 +104,11 @@ pub async fn create_session(
     body: Result<Bytes, BytesRejection>,
 ) -> Result<Response, ApiError> {
     let req: CreateSessionRequest = json_body(&headers, &body?)?;
-    let ip = super::conn::ip_of(peer.map(|Extension(c)| c));
+    let ip = super::conn::client_ip(
+        peer.map(|Extension(c)| c),
+        &headers,
+        &state.config().trusted_proxies,
+    );
     if let Err(wait) = state.session_rate().take(ip) {
         return Err(super::middleware::too_many("sessions created", wait));
     }
