@@ -21,6 +21,8 @@ use trackvla::model::TrackVla;
 use trackvla::protocol::{ErrorReply, TrackReply};
 use trackvla::server::{run, AppState, ServerConfig};
 
+pub mod fleet;
+
 pub const INSTRUCTION: &str = "follow the man in the red jacket";
 
 pub fn root() -> &'static Path {
@@ -193,8 +195,12 @@ pub fn track_form(instruction: &str, frames: Vec<Vec<u8>>) -> Form {
 /// Sends only the head of a POST announcing `len` body bytes; returns the
 /// status and body of the response.
 pub async fn raw_post_head(s: &Server, path: &str, len: usize) -> (u16, String) {
+    raw_post_head_at(s.base.trim_start_matches("http://"), path, len).await
+}
+
+/// [`raw_post_head`] to any `host:port` (a replica, a proxy).
+pub async fn raw_post_head_at(addr: &str, path: &str, len: usize) -> (u16, String) {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let addr = s.base.trim_start_matches("http://");
     let mut tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
     let head = format!(
         "POST {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: image/jpeg\r\nContent-Length: {len}\r\n\r\n"
