@@ -357,12 +357,42 @@ async fn https_with_the_made_certificate() {
     assert_eq!(r.status, 200, "{}", r.text());
     assert_eq!(r.json()["frame_index"], 0);
 
+    // A WebSocket upgrade over TLS (wss://) is switched through to the
+    // replica (curl sees the 101 and then waits, so it is stopped).
+    let ca = nginx.ca_cert_path().display().to_string();
+    let url = format!("{}/v1/sessions/{id}/stream", nginx.https_base());
+    let out = tokio::process::Command::new("curl")
+        .args([
+            "-sS",
+            "-m",
+            "2",
+            "--cacert",
+            &ca,
+            "-D",
+            "-",
+            "-o",
+            "/dev/null",
+        ])
+        .args(["-H", "Connection: Upgrade", "-H", "Upgrade: websocket"])
+        .args(["-H", "Sec-WebSocket-Version: 13"])
+        .args(["-H", "Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ=="])
+        .arg(&url)
+        .output()
+        .await
+        .unwrap();
+    let head = String::from_utf8_lossy(&out.stdout);
+    assert!(head.starts_with("HTTP/1.1 101"), "{head}");
+    assert!(
+        head.to_ascii_lowercase()
+            .contains("sec-websocket-accept: s3pplmbitxaq9kygzzhzrbk+xoo="),
+        "{head}"
+    );
+
     // The certificate is really checked: without trusting it, curl refuses.
     let url = format!("{}/healthz", nginx.https_base());
     let err = curl(&[&url], None).await.unwrap_err();
     assert!(err.contains("exited with 60"), "{err}");
     // It names localhost as well as 127.0.0.1.
-    let ca = nginx.ca_cert_path().display().to_string();
     let url = format!("https://localhost:{}/healthz", nginx.https_port);
     let resolve = format!("localhost:{}:127.0.0.1", nginx.https_port);
     let r = curl(&["--cacert", &ca, "--resolve", &resolve, &url], None)
@@ -510,4 +540,26 @@ async fn a_post_that_reached_a_replica_is_not_retried() {
     let ups = upstreams_of(&log, &id);
     assert_eq!(ups[0], hangup.addr, "the POST went to one replica only");
     assert_eq!(ups[1], format!("{}, {}", hangup.addr, fleet[0].addr));
+}
+
+/// The redis the fleet tests share sessions through: it answers, stops,
+/// comes back on the same port (empty: no persistence), and can hang.
+#[test]
+fn redis_harness_stops_hangs_and_comes_back() {
+    let mut redis = Redis::start();
+    assert!(redis.url().starts_with("redis://127.0.0.1:"));
+    assert_eq!(redis.command(&["SET", "k", "v"]), Resp::Simple("OK".into()));
+    assert_eq!(redis.command(&["GET", "k"]).text().as_deref(), Some("v"));
+    assert_eq!(redis.command(&["DBSIZE"]), Resp::Int(1));
+
+    redis.stop();
+    assert!(!redis.ping());
+    redis.start_again();
+    assert!(redis.ping());
+    assert_eq!(redis.command(&["DBSIZE"]), Resp::Int(0));
+
+    redis.freeze();
+    assert!(!redis.ping(), "a frozen redis answered");
+    redis.thaw();
+    assert!(redis.ping());
 }
