@@ -361,7 +361,7 @@ async fn https_with_the_made_certificate() {
     // replica (curl sees the 101 and then waits, so it is stopped).
     let ca = nginx.ca_cert_path().display().to_string();
     let url = format!("{}/v1/sessions/{id}/stream", nginx.https_base());
-    let out = tokio::process::Command::new("curl")
+    let out = tokio::process::Command::new(program("curl", "curl"))
         .args([
             "-sS",
             "-m",

@@ -30,20 +30,23 @@ pub fn free_port() -> u16 {
         .port()
 }
 
-/// Fails with the package that provides `program` when it cannot be run.
-fn require(program: &str, version_arg: &str, package: &str) {
-    match Command::new(program)
-        .arg(version_arg)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status()
-    {
-        Ok(_) => {}
-        Err(e) => panic!(
-            "`{program}` cannot be run ({e}): the fleet tests need the `{package}` package \
-             (`apt-get install {package}`; .ci/run installs it)"
-        ),
+/// Where `program` is: on `PATH`, else in the sbin folders an ordinary
+/// user's `PATH` often lacks (Debian installs nginx in /usr/sbin). Fails
+/// with the package to install when it is nowhere.
+pub fn program(name: &str, package: &str) -> PathBuf {
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    let dirs = std::env::split_paths(&path)
+        .chain(["/usr/sbin", "/sbin", "/usr/local/sbin"].map(PathBuf::from));
+    for dir in dirs {
+        let p = dir.join(name);
+        if p.is_file() {
+            return p;
+        }
     }
+    panic!(
+        "`{name}` is not installed: the fleet tests need the `{package}` package \
+         (`apt-get install {package}`; .ci/run installs it)"
+    )
 }
 
 /// Waits until `addr` accepts TCP connections, or panics after `limit`
@@ -108,7 +111,6 @@ impl Resp {
 impl Redis {
     /// Starts redis-server on a free port and waits until it answers PING.
     pub fn start() -> Redis {
-        require("redis-server", "--version", "redis-server");
         let dir = tempfile::tempdir().expect("temporary folder");
         let mut redis = Redis {
             process: None,
@@ -147,7 +149,7 @@ impl Redis {
     /// PING; a server already running is stopped first.
     pub fn start_again(&mut self) {
         self.stop();
-        let process = Command::new("redis-server")
+        let process = Command::new(program("redis-server", "redis-server"))
             .args(["--port", &self.port.to_string()])
             .args(["--bind", "127.0.0.1"])
             .args(["--save", ""])
@@ -161,9 +163,7 @@ impl Redis {
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
-            .unwrap_or_else(|e| {
-                panic!("starting redis-server ({e}): apt-get install redis-server")
-            });
+            .unwrap_or_else(|e| panic!("starting redis-server: {e}"));
         self.process = Some(process);
         let start = Instant::now();
         loop {
@@ -362,9 +362,8 @@ pub fn render_nginx_conf(shipped: &str, site: &NginxSite) -> String {
 /// Makes a self-signed certificate for `localhost` and 127.0.0.1, valid one
 /// day, as `dir/cert.pem` and `dir/key.pem`.
 pub fn make_certificate(dir: &Path) -> (PathBuf, PathBuf) {
-    require("openssl", "version", "openssl");
     let (cert, key) = (dir.join("cert.pem"), dir.join("key.pem"));
-    let out = Command::new("openssl")
+    let out = Command::new(program("openssl", "openssl"))
         .args(["req", "-x509", "-newkey", "rsa:2048", "-nodes"])
         .args(["-subj", "/CN=localhost"])
         .args(["-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"])
@@ -409,7 +408,6 @@ struct Prepared {
 }
 
 fn prepare(replicas: &[String]) -> Prepared {
-    require("nginx", "-v", "nginx");
     let dir = tempfile::tempdir().expect("temporary folder");
     // nginx's worker processes may run as another user when the tests run
     // as root: let them into the folder (the key stays 0600, read by the
@@ -443,7 +441,7 @@ fn prepare(replicas: &[String]) -> Prepared {
 
 fn nginx_command(p: &Prepared) -> Command {
     let d = p.dir.path();
-    let mut cmd = Command::new("nginx");
+    let mut cmd = Command::new(program("nginx", "nginx"));
     cmd.arg("-p")
         .arg(format!("{}/", d.display()))
         .arg("-c")
@@ -487,7 +485,7 @@ impl Nginx {
             .stderr(Stdio::null())
             .process_group(0)
             .spawn()
-            .expect("starting nginx (apt-get install nginx)");
+            .expect("starting nginx");
         let mut nginx = Nginx {
             process,
             dir: p.dir,
@@ -638,10 +636,10 @@ impl CurlReply {
 /// `stdin` as its input (for `--data-binary @-`). `Err` has curl's exit
 /// status and message: e.g. 60 for a certificate that is not trusted.
 pub async fn curl(args: &[&str], stdin: Option<Vec<u8>>) -> Result<CurlReply, String> {
-    require("curl", "--version", "curl");
+    let curl = program("curl", "curl");
     let dir = tempfile::tempdir().expect("temporary folder");
     let (head, body) = (dir.path().join("head"), dir.path().join("body"));
-    let mut cmd = tokio::process::Command::new("curl");
+    let mut cmd = tokio::process::Command::new(curl);
     cmd.args(["-sS", "--max-time", "20", "-H", "Expect:"])
         .arg("-D")
         .arg(&head)
