@@ -1,9 +1,9 @@
 //! The shipped `deploy/nginx.conf` in front of real `trackvla serve`
 //! replicas (tests/harness/fleet.rs): the config passes `nginx -t` and
 //! mirrors the server's limits; a session's requests always reach the same
-//! replica; WebSocket streams, HTTPS and the body limit work through it;
-//! a killed replica's share moves to the others; and a POST that reached a
-//! replica is never sent to a second one.
+//! replica; WebSocket streams, HTTPS, the body limit and the per-robot
+//! creation limit work through it; a killed replica's share moves to the
+//! others; and a POST that reached a replica is never sent to a second one.
 //!
 //! With single-process sessions a session lives on the replica that made
 //! it, so these tests make sessions directly on a replica and observe the
@@ -11,7 +11,7 @@
 //! the session, `session_not_found` from any other) and from the access log,
 //! which names the replica that answered each request.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use reqwest::StatusCode;
@@ -428,15 +428,55 @@ async fn a_body_over_8_mib_is_refused_by_the_proxy() {
         .unwrap();
     expect_error(r, StatusCode::BAD_REQUEST, "bad_image").await;
 
+    // (Lines are written as requests end, not always in the order sent.)
     let log = nginx.access_log_when(|l| l.len() == 3);
-    assert_eq!(log[1]["status"], "413");
+    let line = |status: &str| log.iter().find(|l| l["status"] == status).unwrap();
+    let refused = line("413");
     assert!(
-        matches!(log[1]["upstream"].as_str(), Some("" | "-")),
-        "{}",
-        log[1]
+        matches!(refused["upstream"].as_str(), Some("" | "-")),
+        "{refused}"
     );
-    assert_eq!(log[2]["status"], "400");
-    assert_eq!(log[2]["upstream"], fleet[0].addr.as_str());
+    assert_eq!(line("400")["upstream"], fleet[0].addr.as_str());
+}
+
+/// Session creations are limited per robot address at the proxy (the
+/// replicas see only the proxy's address): the burst passes, the next is
+/// answered 429 in the replicas' format without reaching a replica.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn session_creation_is_limited_per_robot_at_the_proxy() {
+    let fleet = replicas(1).await;
+    let nginx = Nginx::start(&addrs(&fleet));
+    let http = reqwest::Client::new();
+    let rate = ServerConfig::default().session_rate;
+    // The burst (and what the rate refills meanwhile) passes, then 429.
+    let start = Instant::now();
+    let mut created = 0;
+    let refused = loop {
+        let r = http
+            .post(format!("{}/v1/sessions", nginx.http_base()))
+            .json(&json!({ "instruction": INSTRUCTION }))
+            .send()
+            .await
+            .unwrap();
+        if r.status() != StatusCode::CREATED {
+            break r;
+        }
+        created += 1;
+        assert!(created <= 2 * rate.burst, "no creation was refused");
+    };
+    let refill = (start.elapsed().as_secs_f64() * rate.per_minute as f64 / 60.0).ceil() as u32;
+    assert!(
+        created > rate.burst && created <= rate.burst + 1 + refill,
+        "{created} created"
+    );
+    assert_eq!(refused.headers()["retry-after"], "1");
+    expect_error(refused, StatusCode::TOO_MANY_REQUESTS, "rate_limited").await;
+    let log = nginx.access_log_when(|l| l.len() == created as usize + 1);
+    let line = log.iter().find(|l| l["status"] == "429").unwrap();
+    assert!(
+        matches!(line["upstream"].as_str(), Some("" | "-")),
+        "{line}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
