@@ -201,9 +201,10 @@ fn shipped_config_matches_the_server_limits() {
         zone.ends_with(&format!("rate={}r/m", d.session_rate.per_minute)),
         "{zone}"
     );
+    // nginx lets burst + 1 through at once.
     let limit = one("limit_req");
     assert!(
-        limit.contains(&format!("burst={}", d.session_rate.burst)),
+        limit.contains(&format!("burst={} ", d.session_rate.burst - 1)),
         "{limit}"
     );
     // Retries never resend a request a replica has taken.
@@ -466,7 +467,7 @@ async fn session_creation_is_limited_per_robot_at_the_proxy() {
     };
     let refill = (start.elapsed().as_secs_f64() * rate.per_minute as f64 / 60.0).ceil() as u32;
     assert!(
-        created > rate.burst && created <= rate.burst + 1 + refill,
+        created >= rate.burst && created <= rate.burst + refill,
         "{created} created"
     );
     assert_eq!(refused.headers()["retry-after"], "1");
