@@ -25,13 +25,9 @@ mod harness;
 use harness::fleet::*;
 use harness::*;
 
-/// `n` replicas, started together.
+/// `n` replicas with the default flags, started together.
 async fn replicas(n: usize) -> Vec<Child> {
-    futures_util::future::join_all((0..n).map(|_| spawn_replica(&[], &[]))).await
-}
-
-fn addrs(replicas: &[Child]) -> Vec<String> {
-    replicas.iter().map(|r| r.addr.clone()).collect()
+    spawn_replicas(n, &[], &[]).await
 }
 
 /// Creates a session at `base` (a replica or the proxy); returns its id.

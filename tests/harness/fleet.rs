@@ -3,8 +3,9 @@
 //! root: a private redis-server ([`Redis`]), the shipped `deploy/nginx.conf`
 //! in front of replicas ([`Nginx`]), HTTPS requests through curl ([`curl`],
 //! [`Nginx::https`]), replicas with fleet flags ([`spawn_replica`],
-//! [`spawn_replica_at`]), a hard kill ([`Child::sigkill`]) and a fake
-//! replica that hangs up on every request ([`HangUp`]).
+//! [`spawn_replicas`], [`spawn_replica_at`]), a hard kill
+//! ([`Child::sigkill`]) and a fake replica that hangs up on every request
+//! ([`HangUp`]).
 //!
 //! redis-server, nginx, openssl and curl must be installed (`.ci/run`
 //! installs them); a missing one fails the test with the package to install,
@@ -704,6 +705,17 @@ pub const REPLICA_FLAGS: [&str; 2] = ["--session-rate-per-min", "0"];
 pub async fn spawn_replica(args: &[&str], envs: &[(&str, &str)]) -> Child {
     let all: Vec<&str> = REPLICA_FLAGS.iter().chain(args).copied().collect();
     spawn_serve(&all, envs).await
+}
+
+/// Starts `n` replicas together ([`spawn_replica`] with the same `args` and
+/// `envs`); `addrs` of the result is what [`Nginx::start`] takes.
+pub async fn spawn_replicas(n: usize, args: &[&str], envs: &[(&str, &str)]) -> Vec<Child> {
+    futures_util::future::join_all((0..n).map(|_| spawn_replica(args, envs))).await
+}
+
+/// The `host:port` of each replica.
+pub fn addrs(replicas: &[Child]) -> Vec<String> {
+    replicas.iter().map(|r| r.addr.clone()).collect()
 }
 
 /// Starts a replica on `addr` (e.g. where a killed one listened, so that the
