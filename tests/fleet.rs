@@ -502,3 +502,124 @@ async fn created(r: reqwest::Response) -> Value {
     assert_eq!(status, StatusCode::CREATED, "{text}");
     serde_json::from_str(&text).unwrap()
 }
+
+fn replica_of(r: &reqwest::Response) -> String {
+    r.headers()
+        .get("x-trackvla-replica")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string()
+}
+
+/// A WebSocket through the proxy, with the replica that took it.
+async fn ws_through(nginx: &harness::fleet::Nginx, id: &str) -> (Ws, String) {
+    let url = format!("{}/v1/sessions/{id}/stream", nginx.ws_base());
+    let (ws, resp) = tokio_tungstenite::connect_async(url.as_str())
+        .await
+        .unwrap();
+    let who = resp
+        .headers()
+        .get("x-trackvla-replica")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    (ws, who)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_robot_streams_through_nginx_and_outlives_the_replicas_that_served_it() {
+    use futures_util::SinkExt;
+    use harness::fleet::{addrs, spawn_replicas, Nginx};
+    use tokio_tungstenite::tungstenite::Message;
+    let frames = frames(40);
+    let want = reference(&frames).await;
+    let redis = Redis::start();
+    let url = redis.url();
+    let mut fleet = spawn_replicas(3, &["--session-store", &url], &[]).await;
+    let nginx = Nginx::start(&addrs(&fleet));
+    let http = reqwest::Client::new();
+    let base = nginx.http_base();
+    let r = http
+        .post(format!("{base}/v1/sessions"))
+        .json(&session_body())
+        .send()
+        .await
+        .unwrap();
+    let id = created(r).await["session_id"].as_str().unwrap().to_string();
+    let kill = |fleet: &mut Vec<Child>, who: &str| {
+        let i = fleet.iter().position(|c| c.addr == who).expect("a replica");
+        fleet.remove(i)
+    };
+    // Frames 0–14 over HTTP: one replica holds the session (affinity).
+    let mut holder = String::new();
+    for i in 0..15 {
+        let r = post(&http, &base, &id, frames[i].clone(), None).await;
+        let who = replica_of(&r);
+        let (_, got) = reply(r).await;
+        assert_same(&got, &want[i], &format!("frame {i} over HTTP"));
+        assert!(
+            holder.is_empty() || holder == who,
+            "affinity: {holder} then {who}"
+        );
+        holder = who;
+    }
+    // Frames 15–20 over a WebSocket, then its replica is killed (SIGKILL).
+    let (mut ws, who) = ws_through(&nginx, &id).await;
+    assert_eq!(who, holder, "the stream reaches the same replica");
+    for i in 15..21 {
+        ws.send(Message::Binary(frames[i].clone().into()))
+            .await
+            .unwrap();
+        let got: TrackReply = serde_json::from_value(next_reply(&mut ws).await).unwrap();
+        assert_same(&got, &want[i], &format!("frame {i} over the stream"));
+    }
+    kill(&mut fleet, &holder).sigkill().await;
+    // The robot sees its stream end, reconnects through the proxy, resumes.
+    let ended = tokio::time::timeout(Duration::from_secs(10), async {
+        use futures_util::StreamExt;
+        loop {
+            match ws.next().await {
+                None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return,
+                Some(Ok(_)) => {}
+            }
+        }
+    })
+    .await;
+    assert!(ended.is_ok(), "the stream of a killed replica ends");
+    let (mut ws, second) = ws_through(&nginx, &id).await;
+    assert_ne!(second, holder, "another replica took the stream");
+    assert!(!second.is_empty());
+    for i in 21..30 {
+        ws.send(Message::Binary(frames[i].clone().into()))
+            .await
+            .unwrap();
+        let got: TrackReply = serde_json::from_value(next_reply(&mut ws).await).unwrap();
+        assert_same(&got, &want[i], &format!("frame {i} after the failover"));
+    }
+    drop(ws);
+    // Frame 30 over HTTP with a key; its replica is killed while it may be
+    // in flight. Whether it died before or after storing the frame, the
+    // retry (same key) is answered as frame 30, counted once.
+    let in_flight = {
+        let (http, base, id, f) = (http.clone(), base.clone(), id.clone(), frames[30].clone());
+        tokio::spawn(async move { post(&http, &base, &id, f, Some("frame-30")).await })
+    };
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    kill(&mut fleet, &second).sigkill().await;
+    let first_try = in_flight.await.unwrap();
+    let status = first_try.status();
+    assert!(
+        status == StatusCode::OK || status.is_server_error(),
+        "first try: {status}"
+    );
+    let r = post(&http, &base, &id, frames[30].clone(), Some("frame-30")).await;
+    let last = replica_of(&r);
+    let (_, got) = reply(r).await;
+    assert_same(&got, &want[30], "frame 30, retried");
+    assert_eq!(last, fleet[0].addr, "the last replica standing");
+    for i in 31..40 {
+        let (who, got) = reply(post(&http, &base, &id, frames[i].clone(), None).await).await;
+        assert_eq!(who, last);
+        assert_same(&got, &want[i], &format!("frame {i} on the last replica"));
+    }
+}
