@@ -623,3 +623,53 @@ async fn a_robot_streams_through_nginx_and_outlives_the_replicas_that_served_it(
         assert_same(&got, &want[i], &format!("frame {i} on the last replica"));
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_session_cap_is_the_fleets_and_stored_sessions_expire() {
+    let redis = Redis::start();
+    let config = |name: &str, ttl_ms: u64| ServerConfig {
+        store: Some(StoreConfig {
+            max_sessions: 2,
+            ttl: Duration::from_millis(ttl_ms),
+            ..store_config(&redis)
+        }),
+        session_ttl: Duration::from_millis(ttl_ms),
+        max_sessions: 2,
+        replica_id: name.into(),
+        ..ServerConfig::default()
+    };
+    let a = Server::start(config("a", 1500)).await;
+    let b = Server::start(config("b", 1500)).await;
+    let first = a.session(session_body()).await;
+    let _second = b.session(session_body()).await;
+    // Each replica holds one session; the fleet holds two: the cap.
+    for s in [&a, &b] {
+        let r = s
+            .http
+            .post(s.url("/v1/sessions"))
+            .json(&session_body())
+            .send()
+            .await
+            .unwrap();
+        assert!(r.headers().contains_key("retry-after"));
+        expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "session_limit").await;
+    }
+    // Every key of a session lives for the TTL.
+    reply(post(&a.http, &a.base, &first, jpeg(0), None).await).await;
+    let keys = redis.command(&["KEYS", &format!("*{first}")]);
+    let harness::fleet::Resp::Array(Some(keys)) = keys else {
+        panic!("KEYS: {keys:?}")
+    };
+    assert_eq!(keys.len(), 2, "meta and history: {keys:?}");
+    for k in keys {
+        let k = k.text().unwrap();
+        let ttl = redis.command(&["PTTL", &k]).text().unwrap();
+        let ttl: i64 = ttl.parse().unwrap();
+        assert!(ttl > 0 && ttl <= 1500, "{k}: PTTL {ttl}");
+    }
+    // Idle past the TTL: gone on every replica, and the cap has room again.
+    tokio::time::sleep(Duration::from_millis(1800)).await;
+    let r = post(&b.http, &b.base, &first, jpeg(1), None).await;
+    expect_error(r, StatusCode::NOT_FOUND, "session_not_found").await;
+    let _third = b.session(session_body()).await;
+}
