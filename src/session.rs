@@ -61,9 +61,12 @@ pub struct SessionState {
     /// known to be current; the next use reloads it).
     pub version: u64,
     /// With a shared store: this replica answered the session's last frame
-    /// (or created it) and nothing has changed it since, so while the store
-    /// is unreachable this copy is known fresh and may go on serving.
+    /// and has seen nothing change it since, so while the store is
+    /// unreachable this copy is taken as fresh and may go on serving.
     pub answered_here: bool,
+    /// With a shared store: the lease token of a commit whose reply was lost
+    /// (it may have been stored); the write-back recognises it as ours.
+    pub uncertain_commit: Option<String>,
     /// With a shared store: this copy has frames or changes the store has
     /// not seen (answered while it was unreachable); written back later.
     pub unsynced: bool,
@@ -82,6 +85,7 @@ impl SessionState {
             created_ms: crate::store::now_ms(),
             version: 0,
             answered_here: false,
+            uncertain_commit: None,
             unsynced: false,
         }
     }
@@ -298,7 +302,9 @@ impl SessionStore {
             return s.clone();
         }
         let s = self.session(id.to_string(), state);
-        map.insert(id.to_string(), s.clone());
+        if let Some(old) = map.insert(id.to_string(), s.clone()) {
+            old.removed.store(true, Ordering::SeqCst);
+        }
         s
     }
 

@@ -71,6 +71,12 @@ fn frames(n: u32) -> Vec<Vec<u8>> {
 fn assert_same(got: &TrackReply, want: &TrackReply, what: &str) {
     assert_eq!(got.frame_index, want.frame_index, "{what}: frame index");
     assert_eq!(got.anchor, want.anchor, "{what}: anchor");
+    assert_eq!(
+        got.waypoints.len(),
+        want.waypoints.len(),
+        "{what}: waypoints"
+    );
+    assert!(!want.waypoints.is_empty());
     for (a, b) in got
         .waypoints
         .iter()
@@ -253,18 +259,18 @@ async fn instruction_changed_on_one_replica_is_used_by_the_next_frame_on_another
     let frames = frames(3);
     let other = "follow the woman with the umbrella";
     let change = Message::Text(json!({ "instruction": other }).to_string().into());
-    // Reference: the same steps on one server.
+    // Reference, on one server: frame 0, then frame 1 under the new
+    // instruction (sent before it on the stream), then frame 2.
     let one = Server::default().await;
     let rid = one.session(session_body()).await;
     let mut want = vec![one.good_frame(&rid, frames[0].clone()).await];
     let mut ws = ws_open(&one.ws_base, &rid).await;
     ws.send(change.clone()).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    want.push(one.good_frame(&rid, frames[1].clone()).await);
-    ws.send(Message::Binary(frames[2].clone().into()))
+    ws.send(Message::Binary(frames[1].clone().into()))
         .await
         .unwrap();
     want.push(serde_json::from_value(next_reply(&mut ws).await).unwrap());
+    want.push(one.good_frame(&rid, frames[2].clone()).await);
     let plain = reference(&frames).await;
     assert!(
         (want[1].score - plain[1].score).abs() > 1e-6,
@@ -279,7 +285,21 @@ async fn instruction_changed_on_one_replica_is_used_by_the_next_frame_on_another
     // The change on a, with no frame there: b's next frame uses it.
     let mut ws = ws_open(&a.ws_base, &id).await;
     ws.send(change).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    let meta = format!("trackvla:{}:meta:{id}", store_config(&redis).namespace);
+    let mut landed = false;
+    for _ in 0..200 {
+        if redis
+            .command(&["HGET", &meta, "instruction"])
+            .text()
+            .as_deref()
+            == Some(other)
+        {
+            landed = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(landed, "the change reached the store");
     let (_, r1) = reply(post(&b.http, &b.base, &id, frames[1].clone(), None).await).await;
     assert_same(&r1, &want[1], "frame 1 on b after the change on a");
     assert!((r1.score - want[1].score).abs() <= TOL);
@@ -339,8 +359,19 @@ async fn with_the_store_down_a_replica_serves_its_sessions_and_writes_them_back(
         .await
         .unwrap();
     expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "store_unavailable").await;
-    // The store is back (empty: it kept nothing on disk); a writes `id` back.
+    // DELETE needs the store: refused, and the session lives on.
+    let r = a
+        .http
+        .delete(a.url(&format!("/v1/sessions/{id}")))
+        .send()
+        .await
+        .unwrap();
+    expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "store_unavailable").await;
+    // The store is back (empty: it kept nothing on disk). a's next frame may
+    // come before its write-back does: it recreates the session either way.
     redis.start_again();
+    let (_, r) = reply(post(&a.http, &a.base, &id, frames[6].clone(), None).await).await;
+    assert_same(&r, &want[6], "frame 6, at once after the restart");
     wait_ok(&a).await;
     let m = a.metrics().await;
     assert!(
@@ -349,7 +380,7 @@ async fn with_the_store_down_a_replica_serves_its_sessions_and_writes_them_back(
     );
     assert!(m.contains("trackvla_store_errors_total{op="), "{m}");
     // Each answers the other's session with the history kept meanwhile.
-    for i in 6..8 {
+    for i in 7..8 {
         let (_, r) = reply(post(&b.http, &b.base, &id, frames[i].clone(), None).await).await;
         assert_same(
             &r,
@@ -414,13 +445,8 @@ async fn the_store_password_works_and_never_shows() {
     let wrong = url.replace(PW, "not-the-password");
     let b = spawn_serve(&[], &[("TRACKVLA_SESSION_STORE", wrong.as_str())]).await;
     let bbase = format!("http://{}", b.addr);
-    let r = http
-        .post(format!("{bbase}/v1/sessions"))
-        .json(&session_body())
-        .send()
-        .await
-        .unwrap();
-    expect_error(r, StatusCode::SERVICE_UNAVAILABLE, "store_unavailable").await;
+    // Degraded before any request has tried the store (it is probed).
+    tokio::time::sleep(Duration::from_millis(600)).await;
     let bh: Value = http
         .get(format!("{bbase}/healthz"))
         .send()
@@ -430,6 +456,15 @@ async fn the_store_password_works_and_never_shows() {
         .await
         .unwrap();
     assert_eq!(bh["status"], "degraded", "{bh}");
+    let r = http
+        .post(format!("{bbase}/v1/sessions"))
+        .json(&session_body())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::SERVICE_UNAVAILABLE);
+    let refused = r.text().await.unwrap();
+    assert!(refused.contains("store_unavailable"), "{refused}");
     let help = std::process::Command::new(env!("CARGO_BIN_EXE_trackvla"))
         .args(["serve", "--help"])
         .env("TRACKVLA_SESSION_STORE", &url)
@@ -442,6 +477,7 @@ async fn the_store_password_works_and_never_shows() {
         ("other log", b.log()),
         ("metrics", metrics),
         ("health", bh.to_string()),
+        ("refusal", refused),
         ("help", help),
     ] {
         assert!(
@@ -672,4 +708,142 @@ async fn the_session_cap_is_the_fleets_and_stored_sessions_expire() {
     let r = post(&b.http, &b.base, &first, jpeg(1), None).await;
     expect_error(r, StatusCode::NOT_FOUND, "session_not_found").await;
     let _third = b.session(session_body()).await;
+}
+
+/// The store's scripts, driven directly: what no sequence of requests can
+/// time reliably.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn store_scripts_keep_leases_exclusive_and_deleted_sessions_deleted() {
+    use trackvla::model::{HistoryFrame, Noise};
+    use trackvla::store::{Begin, Commit, NewFrame, Snapshot, Store, WriteBack};
+    let redis = Redis::start();
+    let store = Store::connect(StoreConfig {
+        window: 2,
+        ..store_config(&redis)
+    })
+    .unwrap();
+    let dev = candle_core::Device::Cpu;
+    let frame =
+        |v: f32| HistoryFrame::new(&candle_core::Tensor::full(v, (4, 8), &dev).unwrap()).unwrap();
+    let now = trackvla::store::now_ms();
+    let id = "0123456789abcdef0123456789abcdef";
+    store.create(id, "follow", &Noise::Zero, now).await.unwrap();
+    // One lease at a time.
+    assert_eq!(
+        store.begin(id, "t1", None, now).await.unwrap(),
+        Begin::Ready { version: 1 }
+    );
+    assert!(matches!(
+        store.begin(id, "t2", None, now).await.unwrap(),
+        Begin::Busy { .. }
+    ));
+    // A write-back from another replica waits for the lease.
+    let f0 = frame(0.0);
+    let snap = |token: &'static str, seen: u64, uncertain: Option<&'static str>| Snapshot {
+        seen_version: seen,
+        token,
+        uncertain_commit: uncertain,
+        instruction: "follow",
+        noise: &Noise::Zero,
+        created_ms: now,
+        next_index: 9,
+        last_reply: None,
+        history: vec![&f0],
+    };
+    assert_eq!(
+        store.write_back(id, snap("t2", 1, None)).await.unwrap(),
+        WriteBack::Busy
+    );
+    let f1 = frame(1.0);
+    let commit = |token: &'static str, expected| NewFrame {
+        token,
+        expected_version: expected,
+        next_index: 1,
+        tokens: &f1,
+        reply: None,
+    };
+    assert_eq!(
+        store.commit(id, commit("t1", 1)).await.unwrap(),
+        Commit::Done {
+            version: 2,
+            clean: true
+        }
+    );
+    assert_eq!(
+        store.commit(id, commit("t1", 2)).await.unwrap(),
+        Commit::Lost,
+        "lease freed"
+    );
+    // A copy that saw version 1 cannot overwrite version 2 ...
+    assert_eq!(
+        store.write_back(id, snap("t3", 1, None)).await.unwrap(),
+        WriteBack::Conflict
+    );
+    // ... unless version 2 is its own commit whose reply it lost.
+    assert_eq!(
+        store
+            .write_back(id, snap("t3", 1, Some("t1")))
+            .await
+            .unwrap(),
+        WriteBack::Done(3)
+    );
+    let s = store
+        .load(id, candle_core::DType::F32, &dev)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!((s.version, s.next_index, s.history.len()), (3, 9, 1));
+    // Deleted stays deleted: no write-back brings it back.
+    assert!(store.delete(id).await.unwrap());
+    assert_eq!(
+        store.write_back(id, snap("t4", 3, None)).await.unwrap(),
+        WriteBack::Conflict
+    );
+    assert!(store
+        .load(id, candle_core::DType::F32, &dev)
+        .await
+        .unwrap()
+        .is_none());
+    // A session the store lost (expired, or a restart) is recreated by a
+    // write-back with a version far from any a stale copy could hold.
+    let lost = "fedcba9876543210fedcba9876543210";
+    match store.write_back(lost, snap("t5", 7, None)).await.unwrap() {
+        WriteBack::Done(v) => assert!(v > 7 + (1 << 19), "version {v}"),
+        other => panic!("{other:?}"),
+    }
+    // The window trims the history.
+    assert!(matches!(
+        store.begin(lost, "t6", None, now).await.unwrap(),
+        Begin::Ready { .. }
+    ));
+    let v = store.version(lost).await.unwrap().unwrap();
+    for token in ["t6"] {
+        let f = NewFrame {
+            token,
+            expected_version: v,
+            next_index: 10,
+            tokens: &f1,
+            reply: None,
+        };
+        store.commit(lost, f).await.unwrap();
+    }
+    assert!(matches!(
+        store.begin(lost, "t7", None, now).await.unwrap(),
+        Begin::Ready { .. }
+    ));
+    let v = store.version(lost).await.unwrap().unwrap();
+    let f = NewFrame {
+        token: "t7",
+        expected_version: v,
+        next_index: 11,
+        tokens: &f1,
+        reply: None,
+    };
+    store.commit(lost, f).await.unwrap();
+    let s = store
+        .load(lost, candle_core::DType::F32, &dev)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(s.history.len(), 2, "window 2");
 }

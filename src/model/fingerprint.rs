@@ -2,8 +2,10 @@
 //! compute dtype", so replicas of a fleet that share a session store only
 //! share sessions when their history tokens mean the same thing.
 //!
-//! For a checkpoint folder it hashes, for every file directly in it (sorted
-//! by name), the name, the length, the first MiB (the config, the tokenizer,
+//! For a checkpoint folder it hashes, for every model file directly in it
+//! (`*.json`, `*.safetensors`, `*.bin`, `*.pth`, `*.gguf`, `*.model`: the
+//! config, tokenizer and weights; a stray README or log does not count),
+//! sorted by name, the name, the length, the first MiB (the config, the tokenizer,
 //! every safetensors header whole), 16 evenly spaced 64 KiB samples and the
 //! last 64 KiB — about 2 MiB read per file whatever its size, so a 14 GB
 //! checkpoint is fingerprinted in well under a second. Two fine-tunes of one
@@ -54,6 +56,15 @@ fn hash_file(h: &mut Sha256, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Whether `p` can hold part of a model (config, tokenizer, weights).
+fn is_model_file(p: &Path) -> bool {
+    let ext = p.extension().and_then(|e| e.to_str()).unwrap_or("");
+    matches!(
+        ext,
+        "json" | "safetensors" | "bin" | "pth" | "gguf" | "model"
+    )
+}
+
 /// The fingerprint of `model` (a folder or a preset name, as `--model`
 /// takes it) loaded in `dtype`, with `quantize` (its flag value) and `seed`
 /// (used by presets only): 16 hex digits.
@@ -72,7 +83,7 @@ pub fn fingerprint(model: &str, dtype: DType, quantize: Option<&str>, seed: u64)
             .map_err(|e| io_err(dir, e))?
             .filter_map(|e| e.ok())
             .map(|e| e.path())
-            .filter(|p| p.is_file())
+            .filter(|p| p.is_file() && is_model_file(p))
             .collect();
         files.sort();
         for p in files {
@@ -132,6 +143,12 @@ mod tests {
             );
         }
         write(b.path(), "model.safetensors", &big);
+        write(b.path(), "README.md", b"a note");
+        assert_eq!(
+            pa(a.path(), DType::F32),
+            pa(b.path(), DType::F32),
+            "not a model file"
+        );
         write(b.path(), "config.json", b"{\"x\": 2}");
         assert_ne!(pa(a.path(), DType::F32), pa(b.path(), DType::F32), "config");
     }

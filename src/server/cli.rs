@@ -134,7 +134,8 @@ pub struct ServeArgs {
     pub max_text_bytes: usize,
     /// Shared session store of a fleet, `redis://[:PASSWORD@]HOST:PORT[/DB]`:
     /// any replica can then answer any session, and sessions survive a
-    /// replica. Default: sessions live in this process.
+    /// replica. Default: sessions live in this process. Prefer the env
+    /// variable for a URL with a password (command lines are visible to `ps`).
     #[arg(long, env = "TRACKVLA_SESSION_STORE", hide_env_values = true)]
     pub session_store: Option<String>,
     /// This replica's name in the `X-Trackvla-Replica` response header
@@ -217,9 +218,11 @@ impl ServeArgs {
             limits.min_side
         );
         let secs = Duration::from_secs;
+        // A renewal (every third of the lease) must be answered before the next.
+        let most = (STORE_LEASE / 3).as_millis() as u64;
         anyhow::ensure!(
-            (1..=60_000).contains(&self.store_timeout_ms),
-            "--store-timeout-ms must be 1–60000"
+            (1..=most).contains(&self.store_timeout_ms),
+            "--store-timeout-ms must be 1–{most}"
         );
         let store = match &self.session_store {
             Some(url) if url.trim().is_empty() => anyhow::bail!(
@@ -228,7 +231,11 @@ impl ServeArgs {
             Some(url) => {
                 // The URL may hold a password: name only its scheme in errors.
                 anyhow::ensure!(
-                    url.starts_with("redis://") || url.starts_with("rediss://"),
+                    !url.starts_with("rediss://"),
+                    "rediss:// (TLS to redis) is not built in: reach redis over a private network or a TLS tunnel and use redis://"
+                );
+                anyhow::ensure!(
+                    url.starts_with("redis://"),
                     "the session store must be a redis://… URL"
                 );
                 Some(crate::store::StoreConfig {

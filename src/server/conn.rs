@@ -141,7 +141,8 @@ pub(super) fn client_ip(
     headers: &axum::http::HeaderMap,
     trusted: &[std::net::IpAddr],
 ) -> std::net::IpAddr {
-    let ip = ip_of(peer);
+    // An IPv4 peer on a dual-stack socket shows as ::ffff:a.b.c.d.
+    let ip = ip_of(peer).to_canonical();
     if !trusted.contains(&ip) {
         return ip;
     }
@@ -153,7 +154,7 @@ pub(super) fn client_ip(
         .map(str::trim)
         .collect::<Vec<_>>();
     for entry in forwarded.iter().rev() {
-        match entry.parse::<std::net::IpAddr>() {
+        match entry.parse::<std::net::IpAddr>().map(|a| a.to_canonical()) {
             Ok(a) if trusted.contains(&a) => continue,
             Ok(a) => return a,
             Err(_) => return ip,
@@ -198,5 +199,7 @@ mod tests {
         bad.insert("x-forwarded-for", HeaderValue::from_static("junk"));
         assert_eq!(ip("10.0.0.2", &bad, &[proxy]), "10.0.0.2");
         assert_eq!(ip("10.0.0.2", &HeaderMap::new(), &[proxy]), "10.0.0.2");
+        // The proxy seen through a dual-stack socket is still the proxy.
+        assert_eq!(ip("::ffff:10.0.0.2", &h, &[proxy]), "192.168.1.7");
     }
 }

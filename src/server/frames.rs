@@ -155,6 +155,9 @@ pub(crate) async fn session_frame(
         return serde_json::from_str(reply)
             .map_err(|e| ApiError::internal(format!("a stored reply is unreadable: {e}")));
     }
+    // Frees the session's lease in the store if this frame ends (or its
+    // client goes away) before the commit does.
+    let mut lease = sync::LeaseGuard::new(state, &session.id, &step);
     let start = Instant::now();
     let work = async {
         let (images, decode_ms) = decode_frames(state, vec![frame.clone()]).await?;
@@ -171,7 +174,7 @@ pub(crate) async fn session_frame(
             .map_err(|e| state.engine_error(e))?;
         Ok((res, decode_ms))
     };
-    let (res, decode_ms) = sync::holding(state, &session.id, &step, work).await?;
+    let ((res, decode_ms), confirmed) = sync::holding(state, &session.id, &step, work).await?;
     state.record_job_ms(res.model_ms());
     let tokens = res
         .new_frames
@@ -195,8 +198,12 @@ pub(crate) async fn session_frame(
         )),
         None => None,
     };
-    let for_store = stored.as_ref().map(|(k, r)| (k.as_str(), r.as_str()));
-    sync::commit_frame(state, session, &mut st, &step, &tokens, for_store).await?;
+    let answered = sync::Answered {
+        tokens: &tokens,
+        reply: stored.as_ref().map(|(k, r)| (k.as_str(), r.as_str())),
+        confirmed,
+    };
+    sync::commit_frame(state, session, &mut st, &step, &mut lease, answered).await?;
     st.push_frame(tokens, state.engine().info().history_frames);
     st.next_index += 1;
     st.last_frame = Some((frame, res.output.best.clone()));

@@ -404,7 +404,9 @@ pub async fn run(
         }
     };
     let limit = state.config().drain_timeout;
-    if tokio::time::timeout(limit, drain).await.is_err() {
+    let drained = tokio::time::timeout(limit, drain).await;
+    sync::final_flush(&state).await;
+    if drained.is_err() {
         tracing::warn!(
             secs = limit.as_secs_f64(),
             streams = state.open_streams(),

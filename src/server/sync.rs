@@ -8,9 +8,9 @@
 //! instruction), and writes the new frame's tokens through when it commits.
 //!
 //! When the store cannot be reached, a replica goes on serving the sessions
-//! whose last frame it answered itself (its copy is then known fresh),
+//! whose last frame it answered itself (its copy is then taken as fresh),
 //! issuing their frame indices locally; their state is written back when the
-//! store answers again (checked every [`PROBE_EVERY`]). Every other session
+//! store answers again (probed every [`PROBE_EVERY`]). Every other session
 //! gets 503 `store_unavailable` with `Retry-After`, never a 404 or a fresh
 //! history. `/healthz` says `degraded` meanwhile.
 
@@ -26,18 +26,25 @@ use super::error::ApiError;
 use super::AppState;
 use crate::model::{HistoryFrame, Noise};
 use crate::session::{ceil_secs, new_id, Session, SessionError, SessionState};
-use crate::store::{self, Begin, Commit, Created, NewFrame, Snapshot, Store, StoreError};
+use crate::store::{
+    self, Begin, Commit, Created, NewFrame, Snapshot, Store, StoreError, WriteBack,
+};
 
 /// How often an unreachable store is probed (and pending write-backs tried).
 pub const PROBE_EVERY: Duration = Duration::from_millis(250);
+/// How often a reachable store is probed while no request uses it, so an
+/// idle replica notices an outage (and `/healthz` says so).
+const IDLE_PROBE_EVERY: Duration = Duration::from_secs(2);
 /// `Retry-After` of a request refused because the store is unreachable.
 const STORE_RETRY_S: u64 = 1;
 
 /// This replica's link to the shared store, with what it knows of its health.
 pub(crate) struct Fleet {
     store: Store,
-    /// Set when a call fails to reach the store; cleared by the next success.
+    /// Set when a call fails to reach the store (and until the first
+    /// successful one); cleared by the next success.
     unreachable: AtomicBool,
+    /// Why, for the log's readers; `/healthz` says only that it is unreachable.
     reason: StdMutex<String>,
     /// Sessions answered while the store was unreachable, to write back.
     pending: StdMutex<HashSet<String>>,
@@ -47,18 +54,21 @@ impl Fleet {
     pub(crate) fn new(store: Store) -> Self {
         Self {
             store,
-            unreachable: AtomicBool::new(false),
-            reason: StdMutex::new(String::new()),
+            unreachable: AtomicBool::new(true),
+            reason: StdMutex::new("the session store has not answered yet".into()),
             pending: StdMutex::new(HashSet::new()),
         }
     }
     fn pending(&self) -> std::sync::MutexGuard<'_, HashSet<String>> {
         self.pending.lock().unwrap_or_else(|e| e.into_inner())
     }
+    fn is_unreachable(&self) -> bool {
+        self.unreachable.load(Ordering::SeqCst)
+    }
     /// Why the replica is degraded, if it is: the store unreachable, or
     /// sessions answered meanwhile not yet written back.
     pub(crate) fn degraded(&self) -> Option<String> {
-        if self.unreachable.load(Ordering::SeqCst) {
+        if self.is_unreachable() {
             let r = self.reason.lock().unwrap_or_else(|e| e.into_inner());
             return Some(r.clone());
         }
@@ -87,7 +97,8 @@ async fn call<T>(
         Err(e) => {
             m.store_errors.with_label_values(&[op]).inc();
             if matches!(e, StoreError::Unavailable(_)) {
-                *fleet.reason.lock().unwrap_or_else(|e| e.into_inner()) = e.to_string();
+                *fleet.reason.lock().unwrap_or_else(|e| e.into_inner()) =
+                    "the session store is unreachable (the replica's log says why)".into();
                 fleet.unreachable.store(true, Ordering::SeqCst);
             }
             tracing::warn!(op, error = %e, "session store call failed");
@@ -97,13 +108,27 @@ async fn call<T>(
     r
 }
 
-fn unavailable(e: &StoreError) -> ApiError {
+/// A store failure as a reply: 503 when it cannot be reached (details stay
+/// in the log), 500 when it answered something unreadable.
+fn store_error(e: &StoreError) -> ApiError {
+    match e {
+        StoreError::Unavailable(_) => ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "store_unavailable",
+            "the session store is unreachable and this replica holds no copy of the session known to be current; retry shortly",
+        )
+        .with_retry_after(STORE_RETRY_S),
+        other => ApiError::internal(other.to_string()),
+    }
+}
+
+fn conflict(id: &str, why: &str) -> ApiError {
     ApiError::new(
         StatusCode::SERVICE_UNAVAILABLE,
-        "store_unavailable",
-        format!("{e}; this replica cannot answer this session now, retry shortly"),
+        "session_conflict",
+        format!("session `{id}`: {why}; the frame was not counted, send it again"),
     )
-    .with_retry_after(STORE_RETRY_S)
+    .with_retry_after(1)
 }
 
 /// A session's copy brought up to a stored one.
@@ -116,6 +141,7 @@ fn apply(st: &mut SessionState, s: store::StoredSession) {
     st.created_ms = s.created_ms;
     st.version = s.version;
     st.answered_here = false;
+    st.uncertain_commit = None;
     st.unsynced = false;
 }
 
@@ -154,7 +180,7 @@ pub(crate) async fn create(
             .map_err(|e| full_error(state, e));
     };
     let id = new_id();
-    let st = SessionState::new(instruction, noise);
+    let mut st = SessionState::new(instruction, noise);
     let made = call(
         state,
         fleet,
@@ -164,12 +190,11 @@ pub(crate) async fn create(
             .create(&id, &st.instruction, &st.noise, st.created_ms),
     )
     .await
-    .map_err(|e| unavailable(&e))?;
+    .map_err(|e| store_error(&e))?;
     match made {
         Created::Yes => {
             // Not `answered_here`: only a frame answered here makes this copy
             // the one to trust while the store is unreachable.
-            let mut st = st;
             st.version = 1;
             Ok(state.sessions().insert(&id, st))
         }
@@ -204,9 +229,18 @@ fn full_error(state: &AppState, e: SessionError) -> ApiError {
     }
 }
 
+/// Whether `id` can be a session id (32 lowercase hex digits, as made by
+/// [`new_id`]): anything else is unknown without asking the store.
+fn is_session_id(id: &str) -> bool {
+    id.len() == 32 && id.bytes().all(|b| matches!(b, b'0'..=b'9' | b'a'..=b'f'))
+}
+
 /// Session `id`: this replica's copy, else loaded from the store; 404 when
 /// unknown or expired, 503 when the store cannot say.
 pub(crate) async fn find(state: &AppState, id: &str) -> Result<Arc<Session>, ApiError> {
+    if !is_session_id(id) {
+        return Err(ApiError::session_not_found(id));
+    }
     if let Some(s) = state.sessions().get(id) {
         return Ok(s);
     }
@@ -224,20 +258,22 @@ pub(crate) async fn find(state: &AppState, id: &str) -> Result<Arc<Session>, Api
             Ok(state.sessions().insert(id, st))
         }
         Ok(false) => Err(ApiError::session_not_found(id)),
-        Err(e) => Err(unavailable(&e)),
+        Err(e) => Err(store_error(&e)),
     }
 }
 
 /// Deletes session `id` everywhere; false if it was unknown or expired.
+/// With a store, the store goes first: while it is unreachable nothing is
+/// deleted (503), here either.
 pub(crate) async fn delete(state: &AppState, id: &str) -> Result<bool, ApiError> {
-    let here = state.sessions().remove(id);
     let Some(fleet) = state.fleet() else {
-        return Ok(here);
+        return Ok(state.sessions().remove(id));
     };
-    fleet.pending().remove(id);
     let stored = call(state, fleet, "delete", fleet.store.delete(id))
         .await
-        .map_err(|e| unavailable(&e))?;
+        .map_err(|e| store_error(&e))?;
+    fleet.pending().remove(id);
+    let here = state.sessions().remove(id);
     Ok(stored || here)
 }
 
@@ -245,17 +281,61 @@ pub(crate) async fn delete(state: &AppState, id: &str) -> Result<bool, ApiError>
 pub(crate) enum Step {
     /// No store: this process's copy is the session.
     Local,
-    /// The store's lease is held with this token; the copy is current.
-    Leased(String),
-    /// The store is unreachable and this replica's copy is known fresh.
+    /// The store's lease is held with `token`, last confirmed at `since`;
+    /// the copy is current.
+    Leased { token: String, since: Instant },
+    /// The store is unreachable and this replica's copy is taken as fresh.
     Offline,
     /// The frame with this idempotency key was answered before: its reply.
     Replay(String),
 }
 
+/// Frees a frame's lease in the store when dropped before its commit did (a
+/// failed frame, or a client that went away mid-frame), so the session is not
+/// held up fleet-wide until the lease expires.
+pub(crate) struct LeaseGuard {
+    state: AppState,
+    id: String,
+    token: Option<String>,
+}
+
+impl LeaseGuard {
+    pub(crate) fn new(state: &AppState, id: &str, step: &Step) -> Self {
+        let token = match step {
+            Step::Leased { token, .. } => Some(token.clone()),
+            _ => None,
+        };
+        Self {
+            state: state.clone(),
+            id: id.to_string(),
+            token,
+        }
+    }
+    fn disarm(&mut self) {
+        self.token = None;
+    }
+}
+
+impl Drop for LeaseGuard {
+    fn drop(&mut self) {
+        let Some(token) = self.token.take() else {
+            return;
+        };
+        let (state, id) = (self.state.clone(), std::mem::take(&mut self.id));
+        if let Ok(rt) = tokio::runtime::Handle::try_current() {
+            rt.spawn(async move {
+                if let Some(fleet) = state.fleet() {
+                    let _ = call(&state, fleet, "release", fleet.store.release(&id, &token)).await;
+                }
+            });
+        }
+    }
+}
+
 /// Gets `st` ready for a frame of `session`: with a store, takes the
 /// session's lease (waiting while another replica answers one of its
-/// frames, up to the job timeout) and reloads the copy if the store moved.
+/// frames, up to the job timeout), writes back what was answered here while
+/// the store was unreachable, and reloads the copy if the store moved.
 pub(crate) async fn begin_frame(
     state: &AppState,
     session: &Session,
@@ -274,20 +354,15 @@ pub(crate) async fn begin_frame(
         return Ok(local_replay(st).unwrap_or(Step::Local));
     };
     let id = session.id.as_str();
-    let offline = |st: &SessionState, e: &StoreError| {
-        if st.answered_here {
-            Ok(local_replay(st).unwrap_or(Step::Offline))
-        } else {
-            Err(unavailable(e))
-        }
-    };
-    if fleet.unreachable.load(Ordering::SeqCst) && st.answered_here {
+    if fleet.is_unreachable() && st.answered_here {
         // Known down: do not make the robot wait for a timeout per frame.
         return Ok(local_replay(st).unwrap_or(Step::Offline));
     }
     let token = new_id();
     let give_up = Instant::now() + state.config().engine.job_timeout;
+    let cache = state.metrics().session_cache.clone();
     loop {
+        let since = Instant::now();
         let began = call(
             state,
             fleet,
@@ -295,14 +370,37 @@ pub(crate) async fn begin_frame(
             fleet.store.begin(id, &token, key, store::now_ms()),
         )
         .await;
-        match began {
-            Err(e) => return offline(st, &e),
+        let version = match began {
+            Err(e @ StoreError::Unavailable(_)) if st.answered_here => {
+                let _ = e;
+                return Ok(local_replay(st).unwrap_or(Step::Offline));
+            }
+            Err(e) => return Err(store_error(&e)),
+            Ok(Begin::Gone) if st.unsynced => {
+                // The store lost it (restarted empty, or it expired) while
+                // this copy holds frames it has not seen: recreate it, then
+                // begin again. A deleted session stays deleted (tombstone).
+                match write_back(state, fleet, id, st, &token).await {
+                    Ok(WriteBack::Done(_)) => continue,
+                    Ok(WriteBack::Busy) => {
+                        tokio::time::sleep(Duration::from_millis(10)).await;
+                        continue;
+                    }
+                    Ok(WriteBack::Conflict) => {
+                        state.sessions().remove(id);
+                        return Err(ApiError::session_not_found(id));
+                    }
+                    Err(e) => return Err(store_error(&e)),
+                }
+            }
             Ok(Begin::Gone) => {
                 state.sessions().remove(id);
                 return Err(ApiError::session_not_found(id));
             }
             Ok(Begin::Replay(reply)) => return Ok(Step::Replay(reply)),
             Ok(Begin::Busy { wait }) => {
+                // Another replica is answering a frame: this copy is stale.
+                st.answered_here = false;
                 if Instant::now() >= give_up {
                     return Err(ApiError::new(
                         StatusCode::SERVICE_UNAVAILABLE,
@@ -313,101 +411,110 @@ pub(crate) async fn begin_frame(
                 }
                 let nap = wait.clamp(Duration::from_millis(2), Duration::from_millis(20));
                 tokio::time::sleep(nap).await;
+                continue;
             }
-            Ok(Begin::Ready { version }) => {
-                let cache = state.metrics().session_cache.clone();
-                if version == st.version && !st.unsynced {
+            Ok(Begin::Ready { version }) => version,
+        };
+        // The lease is ours from here: a failure must free it.
+        let mut guard = LeaseGuard::new(
+            state,
+            id,
+            &Step::Leased {
+                token: token.clone(),
+                since,
+            },
+        );
+        if st.unsynced {
+            // Frames answered here while the store was down: store them
+            // before this one, unless another replica moved the session on.
+            match write_back(state, fleet, id, st, &token).await {
+                Ok(WriteBack::Done(_)) => {
                     cache.with_label_values(&["hit"]).inc();
-                    return Ok(Step::Leased(token));
+                    guard.disarm();
+                    return Ok(Step::Leased { token, since });
                 }
-                if version == st.version && st.unsynced {
-                    // Frames answered here while the store was down: store
-                    // them before this one.
-                    cache.with_label_values(&["hit"]).inc();
-                    write_back(state, fleet, id, st).await.map_err(|e| {
-                        release(state, id, &token);
-                        unavailable(&e)
-                    })?;
-                    return Ok(Step::Leased(token));
-                }
-                cache.with_label_values(&["miss"]).inc();
-                if st.unsynced {
-                    state
-                        .metrics()
-                        .store_write_backs
-                        .with_label_values(&["conflict"])
-                        .inc();
-                    fleet.pending().remove(id);
-                    tracing::warn!(session = %id, "frames answered here while the store was unreachable are dropped: another replica answered the session meanwhile");
-                }
-                match reload(state, fleet, id, st).await {
-                    Ok(true) => return Ok(Step::Leased(token)),
-                    Ok(false) => {
-                        state.sessions().remove(id);
-                        return Err(ApiError::session_not_found(id));
-                    }
-                    Err(e) => {
-                        release(state, id, &token);
-                        return Err(unavailable(&e));
-                    }
-                }
+                Ok(WriteBack::Conflict | WriteBack::Busy) => {}
+                Err(e) => return Err(store_error(&e)),
             }
+        } else if version == st.version {
+            cache.with_label_values(&["hit"]).inc();
+            guard.disarm();
+            return Ok(Step::Leased { token, since });
         }
+        cache.with_label_values(&["miss"]).inc();
+        return match reload(state, fleet, id, st).await {
+            Ok(true) => {
+                guard.disarm();
+                Ok(Step::Leased { token, since })
+            }
+            Ok(false) => {
+                state.sessions().remove(id);
+                Err(ApiError::session_not_found(id))
+            }
+            Err(e) => Err(store_error(&e)),
+        };
     }
 }
 
-/// Frees a lease in the background (a frame that failed before its commit;
-/// if the store is unreachable the lease simply expires).
-fn release(state: &AppState, id: &str, token: &str) {
-    let (state, id, token) = (state.clone(), id.to_string(), token.to_string());
-    tokio::spawn(async move {
-        if let Some(fleet) = state.fleet() {
-            let _ = call(&state, fleet, "release", fleet.store.release(&id, &token)).await;
-        }
-    });
-}
-
-/// Runs `work` (a frame's model step) while renewing the step's lease, and
-/// frees the lease if the work fails.
+/// Runs `work` (a frame's model step) while renewing the step's lease →
+/// its result and when the lease was last confirmed ours. A lease found lost
+/// stops the frame (503 `session_conflict`, not counted).
 pub(crate) async fn holding<T>(
     state: &AppState,
     id: &str,
     step: &Step,
     work: impl Future<Output = Result<T, ApiError>>,
-) -> Result<T, ApiError> {
-    let (Some(fleet), Step::Leased(token)) = (state.fleet(), step) else {
-        return work.await;
+) -> Result<(T, Instant), ApiError> {
+    let (Some(fleet), Step::Leased { token, since }) = (state.fleet(), step) else {
+        return Ok((work.await?, Instant::now()));
     };
-    let every = fleet.store.config().lease / 3;
+    let mut confirmed = *since;
+    let every = (fleet.store.config().lease / 3).max(Duration::from_millis(10));
     let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + every, every);
     tokio::pin!(work);
-    let r = loop {
+    loop {
         tokio::select! {
-            r = &mut work => break r,
+            r = &mut work => return Ok((r?, confirmed)),
             _ = tick.tick() => {
-                // A lost lease shows at the commit; nothing to do here.
-                let _ = call(state, fleet, "renew", fleet.store.renew(id, token)).await;
+                let asked = Instant::now();
+                match call(state, fleet, "renew", fleet.store.renew(id, token)).await {
+                    Ok(true) => confirmed = asked,
+                    Ok(false) => return Err(conflict(id, "the frame's lease expired and another replica may have answered one since")),
+                    // Unknown: the commit decides (below).
+                    Err(_) => {}
+                }
             }
         }
-    };
-    if r.is_err() {
-        release(state, id, token);
     }
-    r
+}
+
+/// A frame's result, to commit ([`commit_frame`]).
+pub(crate) struct Answered<'a> {
+    /// The frame's history tokens.
+    pub tokens: &'a HistoryFrame,
+    /// Its idempotency key and reply JSON.
+    pub reply: Option<(&'a str, &'a str)>,
+    /// When its lease was last confirmed ours ([`holding`]).
+    pub confirmed: Instant,
 }
 
 /// Records a frame answered under `step`: with a store, commits its tokens
-/// (and reply) under the lease; if the store has become unreachable, keeps
-/// it here to write back. Call before applying the frame to `st`; on an
-/// error the frame must not count.
+/// (and reply) under the lease; if the store has become unreachable and the
+/// lease was ours moments ago, keeps it here to write back. Call before
+/// applying the frame to `st`; on an error the frame must not count.
 pub(crate) async fn commit_frame(
     state: &AppState,
     session: &Session,
     st: &mut SessionState,
     step: &Step,
-    tokens: &HistoryFrame,
-    reply: Option<(&str, &str)>,
+    lease: &mut LeaseGuard,
+    answered: Answered<'_>,
 ) -> Result<(), ApiError> {
+    let Answered {
+        tokens,
+        reply,
+        confirmed,
+    } = answered;
     let Some(fleet) = state.fleet() else {
         return Ok(());
     };
@@ -415,10 +522,10 @@ pub(crate) async fn commit_frame(
     let token = match step {
         Step::Local | Step::Replay(_) => return Ok(()),
         Step::Offline => {
-            keep_for_write_back(fleet, id, st);
+            keep_for_write_back(fleet, id, st, None);
             return Ok(());
         }
-        Step::Leased(t) => t,
+        Step::Leased { token, .. } => token,
     };
     let frame = NewFrame {
         token,
@@ -429,42 +536,53 @@ pub(crate) async fn commit_frame(
     };
     match call(state, fleet, "commit", fleet.store.commit(id, frame)).await {
         Ok(Commit::Done { version, clean }) => {
+            lease.disarm();
             st.version = if clean { version } else { 0 };
             st.answered_here = clean;
             Ok(())
         }
         Ok(Commit::Lost) => {
+            lease.disarm();
             st.version = 0;
             st.answered_here = false;
-            Err(ApiError::new(
-                StatusCode::SERVICE_UNAVAILABLE,
-                "session_conflict",
-                format!("session `{id}`: the frame outlasted its lease and another replica may have answered one since; it was not counted, send it again"),
-            )
-            .with_retry_after(1))
+            Err(conflict(
+                id,
+                "the frame outlived its lease and another replica may have answered one since",
+            ))
         }
         Ok(Commit::Gone) => {
+            lease.disarm();
             state.sessions().remove(id);
             Err(ApiError::session_not_found(id))
         }
-        // The lease was ours and nothing else writes under it: the copy is
-        // fresh, so the frame counts here and is written back later.
-        Err(_) => {
-            keep_for_write_back(fleet, id, st);
+        // Nothing else writes under a lease that was ours within its
+        // lifetime, so the copy is fresh: the frame counts here and is
+        // written back later (the commit may even have been stored: its
+        // token lets the write-back know its own write).
+        Err(_) if confirmed.elapsed() < fleet.store.config().lease => {
+            keep_for_write_back(fleet, id, st, Some(token.clone()));
             Ok(())
+        }
+        Err(e) => {
+            st.version = 0;
+            st.answered_here = false;
+            Err(store_error(&e))
         }
     }
 }
 
-fn keep_for_write_back(fleet: &Fleet, id: &str, st: &mut SessionState) {
+fn keep_for_write_back(fleet: &Fleet, id: &str, st: &mut SessionState, commit: Option<String>) {
     st.unsynced = true;
     st.answered_here = true;
+    if commit.is_some() {
+        st.uncertain_commit = commit;
+    }
     fleet.pending().insert(id.to_string());
 }
 
 /// Brings `st` up to the stored session before a read (a VQA over its
 /// history); served from the copy when the store is unreachable and the copy
-/// is known fresh.
+/// is taken as fresh.
 pub(crate) async fn refresh(
     state: &AppState,
     session: &Session,
@@ -474,7 +592,7 @@ pub(crate) async fn refresh(
         return Ok(());
     };
     let id = session.id.as_str();
-    if st.unsynced || (fleet.unreachable.load(Ordering::SeqCst) && st.answered_here) {
+    if st.unsynced || (fleet.is_unreachable() && st.answered_here) {
         return Ok(());
     }
     let cache = state.metrics().session_cache.clone();
@@ -488,18 +606,15 @@ pub(crate) async fn refresh(
             match reload(state, fleet, id, st).await {
                 Ok(true) => Ok(()),
                 Ok(false) => Err(ApiError::session_not_found(id)),
-                Err(e) => Err(unavailable(&e)),
+                Err(e) => Err(store_error(&e)),
             }
         }
         Ok(None) => {
             state.sessions().remove(id);
             Err(ApiError::session_not_found(id))
         }
-        Err(e) if st.answered_here => {
-            let _ = e;
-            Ok(())
-        }
-        Err(e) => Err(unavailable(&e)),
+        Err(StoreError::Unavailable(_)) if st.answered_here => Ok(()),
+        Err(e) => Err(store_error(&e)),
     }
 }
 
@@ -525,7 +640,12 @@ pub(crate) async fn set_instruction(
     {
         Ok(Some(v)) => {
             // Current only if nothing else moved it in between.
-            st.version = if v == st.version + 1 { v } else { 0 };
+            if v == st.version + 1 {
+                st.version = v;
+            } else {
+                st.version = 0;
+                st.answered_here = false;
+            }
             st.instruction = instruction;
             Ok(())
         }
@@ -533,24 +653,27 @@ pub(crate) async fn set_instruction(
             state.sessions().remove(id);
             Err(ApiError::session_not_found(id))
         }
-        Err(_) if st.answered_here => {
+        Err(StoreError::Unavailable(_)) if st.answered_here => {
             st.instruction = instruction;
-            keep_for_write_back(fleet, id, &mut st);
+            keep_for_write_back(fleet, id, &mut st, None);
             Ok(())
         }
-        Err(e) => Err(unavailable(&e)),
+        Err(e) => Err(store_error(&e)),
     }
 }
 
-/// Writes `st` back (it holds what the store has not seen).
+/// Writes `st` back (it holds what the store has not seen) under `token`.
 async fn write_back(
     state: &AppState,
     fleet: &Fleet,
     id: &str,
     st: &mut SessionState,
-) -> Result<(), StoreError> {
+    token: &str,
+) -> Result<WriteBack, StoreError> {
     let snap = Snapshot {
         seen_version: st.version,
+        token,
+        uncertain_commit: st.uncertain_commit.as_deref(),
         instruction: &st.instruction,
         noise: &st.noise,
         created_ms: st.created_ms,
@@ -559,35 +682,94 @@ async fn write_back(
         history: st.history.iter().collect(),
     };
     let wb = state.metrics().store_write_backs.clone();
-    match call(state, fleet, "write_back", fleet.store.write_back(id, snap)).await {
-        Ok(Some(v)) => {
-            st.version = v;
+    let r = call(state, fleet, "write_back", fleet.store.write_back(id, snap)).await;
+    match &r {
+        Ok(WriteBack::Done(v)) => {
+            st.version = *v;
             st.unsynced = false;
+            st.uncertain_commit = None;
             st.answered_here = true;
             fleet.pending().remove(id);
             wb.with_label_values(&["ok"]).inc();
             tracing::info!(session = %id, "session written back to the store");
-            Ok(())
         }
-        Ok(None) => {
+        Ok(WriteBack::Conflict) => {
             wb.with_label_values(&["conflict"]).inc();
             st.version = 0;
             st.unsynced = false;
+            st.uncertain_commit = None;
             st.answered_here = false;
             fleet.pending().remove(id);
-            tracing::warn!(session = %id, "frames answered here while the store was unreachable are dropped: another replica answered the session meanwhile");
-            Ok(())
+            tracing::warn!(session = %id, "frames answered here while the store was unreachable are dropped: another replica changed or deleted the session meanwhile");
         }
-        Err(e) => {
+        Ok(WriteBack::Busy) => {}
+        Err(_) => {
             wb.with_label_values(&["failed"]).inc();
-            Err(e)
         }
+    }
+    r
+}
+
+/// Writes back every session answered here while the store was unreachable
+/// (skipping those busy with a frame: that frame writes them back itself).
+async fn flush(state: &AppState, fleet: &Fleet) {
+    let pending: HashSet<String> = fleet.pending().iter().cloned().collect();
+    if pending.is_empty() {
+        return;
+    }
+    let token = new_id();
+    for s in state.sessions().all() {
+        if !pending.contains(&s.id) {
+            continue;
+        }
+        let Ok(mut st) = s.state.try_lock() else {
+            continue;
+        };
+        if st.unsynced
+            && write_back(state, fleet, &s.id, &mut st, &token)
+                .await
+                .is_err()
+        {
+            return;
+        }
+    }
+    // Sessions no longer held here have nothing left to write.
+    let held: HashSet<String> = state
+        .sessions()
+        .all()
+        .into_iter()
+        .map(|s| s.id.clone())
+        .collect();
+    fleet.pending().retain(|id| held.contains(id));
+    state
+        .metrics()
+        .store_degraded
+        .set(i64::from(fleet.degraded().is_some()));
+}
+
+/// At shutdown: one last try, bounded, to write back what was answered
+/// while the store was unreachable.
+pub(crate) async fn final_flush(state: &AppState) {
+    let Some(fleet) = state.fleet() else {
+        return;
+    };
+    if fleet.pending().is_empty() {
+        return;
+    }
+    let done = tokio::time::timeout(Duration::from_secs(2), flush(state, fleet)).await;
+    let left = fleet.pending().len();
+    if done.is_err() || left > 0 {
+        tracing::warn!(
+            sessions = left,
+            "stopping with sessions answered while the store was unreachable not written back"
+        );
     }
 }
 
 /// The fleet's housekeeping, run every [`PROBE_EVERY`] until shutdown:
-/// probes an unreachable store, writes back what was answered meanwhile, and
-/// keeps sessions in use here alive in the store (every quarter TTL).
+/// probes the store (often while it is unreachable, now and then while it
+/// is idle), writes back what was answered meanwhile, and keeps sessions in
+/// use here alive in the store (every quarter TTL).
 pub(crate) async fn maintain(state: AppState) {
     let Some(fleet) = state.fleet() else {
         return;
@@ -595,41 +777,22 @@ pub(crate) async fn maintain(state: AppState) {
     let mut stop = state.shutdown_signal();
     let mut tick = tokio::time::interval(PROBE_EVERY);
     let touch_every = state.config().session_ttl / 4;
-    let mut touched = Instant::now();
+    let (mut touched, mut probed) = (Instant::now(), Instant::now() - IDLE_PROBE_EVERY);
     loop {
         tokio::select! {
             _ = tick.tick() => {}
             _ = stop.wait_for(|s| *s) => break,
         }
-        let pending: Vec<String> = fleet.pending().iter().cloned().collect();
-        if fleet.unreachable.load(Ordering::SeqCst) || !pending.is_empty() {
+        let pending = !fleet.pending().is_empty();
+        if fleet.is_unreachable() || pending || probed.elapsed() >= IDLE_PROBE_EVERY {
+            probed = Instant::now();
             if call(&state, fleet, "ping", fleet.store.ping())
                 .await
                 .is_err()
             {
                 continue;
             }
-            for s in state.sessions().all() {
-                if !pending.contains(&s.id) {
-                    continue;
-                }
-                let mut st = s.state.lock().await;
-                if st.unsynced && write_back(&state, fleet, &s.id, &mut st).await.is_err() {
-                    break;
-                }
-            }
-            // Sessions no longer held here have nothing left to write.
-            let held: HashSet<String> = state
-                .sessions()
-                .all()
-                .into_iter()
-                .map(|s| s.id.clone())
-                .collect();
-            fleet.pending().retain(|id| held.contains(id));
-            state
-                .metrics()
-                .store_degraded
-                .set(i64::from(fleet.degraded().is_some()));
+            flush(&state, fleet).await;
         }
         if touched.elapsed() >= touch_every {
             touched = Instant::now();

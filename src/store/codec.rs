@@ -113,9 +113,11 @@ pub fn decode_frame(
         .chunks_exact(4)
         .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize)
         .collect();
-    let n: usize = dims.iter().product();
+    let n = dims
+        .iter()
+        .try_fold(dtype.size_in_bytes(), |acc, &d| acc.checked_mul(d));
     let data = &bytes[data_at..];
-    if data.len() != n * dtype.size_in_bytes() {
+    if n != Some(data.len()) {
         return Err(bad("size does not match its shape"));
     }
     let t = Tensor::from_raw_buffer(data, dtype, &dims, device).map_err(codec)?;

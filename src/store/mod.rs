@@ -44,6 +44,9 @@ pub enum StoreError {
     /// Something stored could not be read back.
     #[error("session store holds unreadable data: {0}")]
     Codec(String),
+    /// The store answered something this version does not understand.
+    #[error("session store gave an unexpected reply: {0}")]
+    Protocol(String),
     #[error("bad session store address: {0}")]
     Address(String),
 }
@@ -55,8 +58,9 @@ impl From<redis::RedisError> for StoreError {
     }
 }
 
-/// Settings of the store; the same on every replica of a fleet.
-#[derive(Debug, Clone)]
+/// Settings of the store; the same on every replica of a fleet. Its
+/// `Debug` form hides the URL (it may hold a password).
+#[derive(Clone)]
 pub struct StoreConfig {
     /// `redis://[:PASSWORD@]HOST:PORT[/DB]`.
     pub url: String,
@@ -72,6 +76,20 @@ pub struct StoreConfig {
     pub lease: Duration,
     /// Longest wait for one redis reply.
     pub timeout: Duration,
+}
+
+impl std::fmt::Debug for StoreConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StoreConfig")
+            .field("url", &"<hidden>")
+            .field("namespace", &self.namespace)
+            .field("ttl", &self.ttl)
+            .field("max_sessions", &self.max_sessions)
+            .field("window", &self.window)
+            .field("lease", &self.lease)
+            .field("timeout", &self.timeout)
+            .finish()
+    }
 }
 
 /// What [`Store::create`] did.
@@ -111,6 +129,18 @@ pub enum Commit {
     Gone,
 }
 
+/// What [`Store::write_back`] did.
+#[derive(Debug, PartialEq, Eq)]
+pub enum WriteBack {
+    /// Stored; the session is now at this version.
+    Done(u64),
+    /// Another replica changed the session meanwhile, or it was deleted:
+    /// nothing was written (the store's state wins).
+    Conflict,
+    /// Another frame holds the session's lease; try again later.
+    Busy,
+}
+
 /// A session as stored.
 pub struct StoredSession {
     pub instruction: String,
@@ -129,6 +159,11 @@ pub struct StoredSession {
 pub struct Snapshot<'a> {
     /// The stored version this replica's copy started from.
     pub seen_version: u64,
+    /// The lease token the write-back runs under (its frame's, or a fresh one).
+    pub token: &'a str,
+    /// The token of a commit of this replica whose reply was lost (it may
+    /// have been stored).
+    pub uncertain_commit: Option<&'a str>,
     pub instruction: &'a str,
     pub noise: &'a Noise,
     pub created_ms: u64,
@@ -182,7 +217,7 @@ fn int(v: &Value) -> Option<i64> {
 }
 
 fn unexpected(op: &str, v: &Value) -> StoreError {
-    StoreError::Unavailable(format!("unexpected reply to {op}: {v:?}"))
+    StoreError::Protocol(format!("to {op}: {v:?}"))
 }
 
 impl Store {
@@ -213,13 +248,14 @@ impl Store {
         format!("trackvla:{}:live", self.config.namespace)
     }
 
-    /// The four keys of session `id`, in the scripts' order.
-    fn keys(&self, id: &str) -> [String; 4] {
+    /// The five keys of session `id`, in the scripts' order.
+    fn keys(&self, id: &str) -> [String; 5] {
         [
             self.key("meta", id),
             self.key("hist", id),
             self.key("lease", id),
             self.live_key(),
+            self.key("deleted", id),
         ]
     }
 
@@ -445,8 +481,18 @@ impl Store {
         id: &str,
         instruction: &str,
     ) -> Result<Option<u64>, StoreError> {
+        let (now, ttl) = (now_ms().to_string(), ms(self.config.ttl).to_string());
         let v = self
-            .run(&scripts::SET_INSTRUCTION, id, &[instruction.as_bytes()])
+            .run(
+                &scripts::SET_INSTRUCTION,
+                id,
+                &[
+                    instruction.as_bytes(),
+                    now.as_bytes(),
+                    ttl.as_bytes(),
+                    id.as_bytes(),
+                ],
+            )
             .await?;
         match int(&v) {
             Some(n) if n >= 0 => Ok(Some(n as u64)),
@@ -457,13 +503,15 @@ impl Store {
 
     /// Deletes session `id`; false if it was unknown or expired.
     pub async fn delete(&self, id: &str) -> Result<bool, StoreError> {
-        let v = self.run(&scripts::DELETE, id, &[id.as_bytes()]).await?;
+        let ttl = ms(self.config.ttl).to_string();
+        let v = self
+            .run(&scripts::DELETE, id, &[id.as_bytes(), ttl.as_bytes()])
+            .await?;
         Ok(int(&v) == Some(1))
     }
 
-    /// Replaces session `id`'s stored state with `s` → the new version, or
-    /// `None` when another replica changed it since `s.seen_version`.
-    pub async fn write_back(&self, id: &str, s: Snapshot<'_>) -> Result<Option<u64>, StoreError> {
+    /// Replaces session `id`'s stored state with `s`.
+    pub async fn write_back(&self, id: &str, s: Snapshot<'_>) -> Result<WriteBack, StoreError> {
         let c = &self.config;
         let (key, reply) = s
             .last_reply
@@ -479,6 +527,10 @@ impl Store {
             key.to_string(),
             reply.to_string(),
             s.seen_version.to_string(),
+            s.token.to_string(),
+            s.uncertain_commit.unwrap_or("").to_string(),
+            // 2^20 … 2^40: far past any version a copy elsewhere can hold.
+            rand::random_range((1u64 << 20)..(1u64 << 40)).to_string(),
         ]
         .into_iter()
         .map(String::into_bytes)
@@ -495,8 +547,9 @@ impl Store {
             .collect();
         let v = self.run(&scripts::WRITE_BACK, id, &args).await?;
         match int(&v) {
-            Some(n) if n >= 0 => Ok(Some(n as u64)),
-            Some(_) => Ok(None),
+            Some(n) if n >= 0 => Ok(WriteBack::Done(n as u64)),
+            Some(-2) => Ok(WriteBack::Busy),
+            Some(_) => Ok(WriteBack::Conflict),
             None => Err(unexpected("write_back", &v)),
         }
     }

@@ -2,12 +2,15 @@
 //!
 //! Keys of a session, in this order for every script: `KEYS[1]` its meta
 //! hash, `KEYS[2]` its history list, `KEYS[3]` its lease, `KEYS[4]` the
-//! fleet's live-session set (member = session id, score = last use in ms).
+//! fleet's live-session set (member = session id, score = last use in ms),
+//! `KEYS[5]` its tombstone (set by DELETE for a TTL, so that no replica's
+//! write-back brings a deleted session back).
 //!
 //! Meta fields: `instruction`, `noise`, `created_ms`, `last_seen_ms`,
 //! `version` (bumped by every frame, instruction change and write-back),
-//! `next_index`, and `idem_key` / `idem_reply` (the last frame's
-//! idempotency key and its reply).
+//! `next_index`, `idem_key` / `idem_reply` (the last frame's idempotency key
+//! and its reply) and `last_token` (the lease token of the last commit, so a
+//! replica whose commit reply was lost can tell its own write from another's).
 
 use std::sync::LazyLock;
 
@@ -101,7 +104,7 @@ else
 end
 local v = redis.call('HINCRBY', KEYS[1], 'version', 1)
 redis.call('HSET', KEYS[1], 'next_index', ARGV[7], 'last_seen_ms', ARGV[3],
-  'idem_key', ARGV[8], 'idem_reply', ARGV[9])
+  'idem_key', ARGV[8], 'idem_reply', ARGV[9], 'last_token', ARGV[1])
 redis.call('PEXPIRE', KEYS[1], ARGV[2])
 redis.call('ZADD', KEYS[4], ARGV[3], ARGV[4])
 local clean = 0
@@ -111,23 +114,28 @@ return {'ok', v, clean}
     )
 });
 
-/// ARGV: instruction. → the new version, or -1 when the session is gone.
+/// ARGV: instruction, now_ms, ttl_ms, id. → the new version, or -1 when the
+/// session is gone.
 pub static SET_INSTRUCTION: LazyLock<Script> = LazyLock::new(|| {
     Script::new(
         r#"
 if redis.call('EXISTS', KEYS[1]) == 0 then return -1 end
-redis.call('HSET', KEYS[1], 'instruction', ARGV[1])
+redis.call('HSET', KEYS[1], 'instruction', ARGV[1], 'last_seen_ms', ARGV[2])
+redis.call('PEXPIRE', KEYS[1], ARGV[3])
+redis.call('PEXPIRE', KEYS[2], ARGV[3])
+redis.call('ZADD', KEYS[4], ARGV[2], ARGV[4])
 return redis.call('HINCRBY', KEYS[1], 'version', 1)
 "#,
     )
 });
 
-/// ARGV: id. → 1 if the session existed.
+/// ARGV: id, ttl_ms. → 1 if the session existed. Leaves a tombstone for a TTL.
 pub static DELETE: LazyLock<Script> = LazyLock::new(|| {
     Script::new(
         r#"
 local n = redis.call('DEL', KEYS[1], KEYS[2], KEYS[3])
 redis.call('ZREM', KEYS[4], ARGV[1])
+redis.call('SET', KEYS[5], '1', 'PX', ARGV[2])
 if n > 0 then return 1 end
 return 0
 "#,
@@ -135,27 +143,42 @@ return 0
 });
 
 /// ARGV: id, now_ms, ttl_ms, instruction, noise, next_index, created_ms,
-/// idempotency key, reply, the version the replica last saw, then each
-/// history frame, oldest first. Replaces the session's state with a
-/// replica's (frames it answered while the store was unreachable) → the new
-/// version, or -1 when another replica changed the session meanwhile (then
-/// nothing is written). A session that expired meanwhile is recreated.
+/// idempotency key, reply, the version the replica last saw, its lease
+/// token, the token of a commit whose reply it lost (`''` none), a random
+/// version jump, then each history frame, oldest first.
+///
+/// Replaces the session's state with a replica's (frames it answered while
+/// the store was unreachable) → the new version; -1 when another replica
+/// changed the session meanwhile or it was deleted (nothing is written); -2
+/// while another frame holds its lease (try again later). A session the
+/// store lost (restarted empty, or expired) is recreated, its version jumped
+/// by the random amount so that no copy elsewhere holds a version it reuses.
 pub static WRITE_BACK: LazyLock<Script> = LazyLock::new(|| {
     Script::new(
         r#"
-local seen = redis.call('HGET', KEYS[1], 'version')
-if seen and seen ~= ARGV[10] then return -1 end
+if redis.call('EXISTS', KEYS[5]) == 1 then return -1 end
+local lease = redis.call('GET', KEYS[3])
+if lease and lease ~= ARGV[11] then return -2 end
+local seen = tonumber(ARGV[10])
+local stored = redis.call('HGET', KEYS[1], 'version')
+local v
+if stored then
+  stored = tonumber(stored)
+  local own = ARGV[12] ~= '' and stored == seen + 1
+    and redis.call('HGET', KEYS[1], 'last_token') == ARGV[12]
+  if stored ~= seen and not own then return -1 end
+  v = stored + 1
+else
+  v = seen + 1 + tonumber(ARGV[13])
+end
 redis.call('DEL', KEYS[2])
-for i = 11, #ARGV do redis.call('RPUSH', KEYS[2], ARGV[i]) end
+for i = 14, #ARGV do redis.call('RPUSH', KEYS[2], ARGV[i]) end
 redis.call('HSETNX', KEYS[1], 'created_ms', ARGV[7])
 redis.call('HSET', KEYS[1], 'instruction', ARGV[4], 'noise', ARGV[5], 'next_index', ARGV[6],
-  'last_seen_ms', ARGV[2], 'idem_key', ARGV[8], 'idem_reply', ARGV[9])
--- From the version the replica saw, not the stored one: a store that lost
--- its data (restarted empty) must not hand out versions a stale copy holds.
-local v = tonumber(ARGV[10]) + 1
-redis.call('HSET', KEYS[1], 'version', v)
+  'last_seen_ms', ARGV[2], 'idem_key', ARGV[8], 'idem_reply', ARGV[9], 'version', v,
+  'last_token', ARGV[11])
 redis.call('PEXPIRE', KEYS[1], ARGV[3])
-if #ARGV >= 11 then redis.call('PEXPIRE', KEYS[2], ARGV[3]) end
+if #ARGV >= 14 then redis.call('PEXPIRE', KEYS[2], ARGV[3]) end
 redis.call('ZADD', KEYS[4], ARGV[2], ARGV[1])
 return v
 "#,
@@ -167,6 +190,7 @@ pub static TOUCH: LazyLock<Script> = LazyLock::new(|| {
     Script::new(
         r#"
 if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+redis.call('HSET', KEYS[1], 'last_seen_ms', ARGV[1])
 redis.call('PEXPIRE', KEYS[1], ARGV[2])
 redis.call('PEXPIRE', KEYS[2], ARGV[2])
 redis.call('ZADD', KEYS[4], ARGV[1], ARGV[3])
