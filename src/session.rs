@@ -239,17 +239,22 @@ impl SessionStore {
         !s.is_active() && s.idle_for() >= self.ttl
     }
 
+    /// Drops the expired sessions of `map`, marking each removed.
+    fn free_expired(&self, map: &mut HashMap<String, Arc<Session>>) {
+        map.retain(|_, s| {
+            let keep = !self.expired(s);
+            if !keep {
+                s.removed.store(true, Ordering::SeqCst);
+            }
+            keep
+        });
+    }
+
     /// Creates a session, freeing expired ones first when at the cap.
     pub fn create(&self, instruction: String, noise: Noise) -> Result<Arc<Session>, SessionError> {
         let mut map = self.map();
         if map.len() >= self.max_sessions {
-            map.retain(|_, s| {
-                let keep = !self.expired(s);
-                if !keep {
-                    s.removed.store(true, Ordering::SeqCst);
-                }
-                keep
-            });
+            self.free_expired(&mut map);
         }
         if map.len() >= self.max_sessions {
             // Sessions in use cannot expire before they go idle, so only idle
@@ -290,13 +295,7 @@ impl SessionStore {
     pub fn insert(&self, id: &str, state: SessionState) -> Arc<Session> {
         let mut map = self.map();
         if map.len() >= self.max_sessions {
-            map.retain(|_, s| {
-                let keep = !self.expired(s);
-                if !keep {
-                    s.removed.store(true, Ordering::SeqCst);
-                }
-                keep
-            });
+            self.free_expired(&mut map);
         }
         if let Some(s) = map.get(id).filter(|s| !self.expired(s)) {
             return s.clone();
@@ -349,13 +348,7 @@ impl SessionStore {
     pub fn sweep(&self) -> usize {
         let mut map = self.map();
         let before = map.len();
-        map.retain(|_, s| {
-            let keep = !self.expired(s);
-            if !keep {
-                s.removed.store(true, Ordering::SeqCst);
-            }
-            keep
-        });
+        self.free_expired(&mut map);
         before - map.len()
     }
 

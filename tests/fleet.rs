@@ -117,12 +117,18 @@ async fn reply(r: reqwest::Response) -> (String, TrackReply) {
 }
 
 async fn health(s: &Server) -> Value {
-    s.http
-        .get(s.url("/healthz"))
+    get_json(&s.http, &s.url("/healthz")).await
+}
+
+async fn get_json(http: &reqwest::Client, url: &str) -> Value {
+    http.get(url).send().await.unwrap().json().await.unwrap()
+}
+
+/// POST /v1/sessions at `base` (zero noise) → the raw response.
+async fn create_at(http: &reqwest::Client, base: &str) -> reqwest::Response {
+    http.post(format!("{base}/v1/sessions"))
+        .json(&session_body())
         .send()
-        .await
-        .unwrap()
-        .json()
         .await
         .unwrap()
 }
@@ -413,25 +419,13 @@ async fn the_store_password_works_and_never_shows() {
     let a = spawn_serve(&["--replica-id", "a"], &envs).await;
     let http = reqwest::Client::new();
     let base = format!("http://{}", a.addr);
-    let r = http
-        .post(format!("{base}/v1/sessions"))
-        .json(&session_body())
-        .send()
-        .await
-        .unwrap();
+    let r = create_at(&http, &base).await;
     assert_eq!(r.headers()["x-trackvla-replica"], "a");
     let r = created(r).await;
     let id = r["session_id"].as_str().unwrap().to_string();
     let (_, first) = reply(post(&http, &base, &id, jpeg(0), None).await).await;
     assert_eq!(first.frame_index, 0);
-    let health: Value = http
-        .get(format!("{base}/healthz"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let health: Value = get_json(&http, &format!("{base}/healthz")).await;
     assert_eq!(health["session_store"], "redis");
     let metrics = http
         .get(format!("{base}/metrics"))
@@ -447,21 +441,9 @@ async fn the_store_password_works_and_never_shows() {
     let bbase = format!("http://{}", b.addr);
     // Degraded before any request has tried the store (it is probed).
     tokio::time::sleep(Duration::from_millis(600)).await;
-    let bh: Value = http
-        .get(format!("{bbase}/healthz"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let bh: Value = get_json(&http, &format!("{bbase}/healthz")).await;
     assert_eq!(bh["status"], "degraded", "{bh}");
-    let r = http
-        .post(format!("{bbase}/v1/sessions"))
-        .json(&session_body())
-        .send()
-        .await
-        .unwrap();
+    let r = create_at(&http, &bbase).await;
     assert_eq!(r.status(), StatusCode::SERVICE_UNAVAILABLE);
     let refused = r.text().await.unwrap();
     assert!(refused.contains("store_unavailable"), "{refused}");
@@ -575,12 +557,7 @@ async fn a_robot_streams_through_nginx_and_outlives_the_replicas_that_served_it(
     let nginx = Nginx::start(&addrs(&fleet));
     let http = reqwest::Client::new();
     let base = nginx.http_base();
-    let r = http
-        .post(format!("{base}/v1/sessions"))
-        .json(&session_body())
-        .send()
-        .await
-        .unwrap();
+    let r = create_at(&http, &base).await;
     let id = created(r).await["session_id"].as_str().unwrap().to_string();
     let kill = |fleet: &mut Vec<Child>, who: &str| {
         let i = fleet.iter().position(|c| c.addr == who).expect("a replica");

@@ -30,6 +30,18 @@ async fn replicas(n: usize) -> Vec<Child> {
     spawn_replicas(n, &[], &[]).await
 }
 
+/// `n` requests of `/healthz` through the proxy, each answered 200.
+async fn healthz_ok(http: &reqwest::Client, nginx: &Nginx, n: usize) {
+    for _ in 0..n {
+        let r = http
+            .get(format!("{}/healthz", nginx.http_base()))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::OK);
+    }
+}
+
 /// Creates a session at `base` (a replica or the proxy); returns its id.
 async fn create(http: &reqwest::Client, base: &str) -> String {
     let r = http
@@ -245,14 +257,7 @@ async fn a_session_always_reaches_the_same_replica() {
         }
     }
     // Requests without a session id are spread over the replicas.
-    for _ in 0..24 {
-        let r = http
-            .get(format!("{}/healthz", nginx.http_base()))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), StatusCode::OK);
-    }
+    healthz_ok(&http, &nginx, 24).await;
 
     let log = nginx.access_log_when(|l| l.iter().filter(|l| l["uri"] == "/healthz").count() == 24);
     for (id, holder) in &routed {
@@ -497,14 +502,7 @@ async fn a_killed_replica_leaves_the_others_serving() {
             .unwrap();
         assert_eq!(r.status(), StatusCode::OK, "{}", r.text().await.unwrap());
     }
-    for _ in 0..8 {
-        let r = http
-            .get(format!("{}/healthz", nginx.http_base()))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status(), StatusCode::OK);
-    }
+    healthz_ok(&http, &nginx, 8).await;
 
     let log = nginx.access_log_when(|l| l.len() == 40);
     assert!(log.iter().all(|l| l["status"] != "502"), "{log:?}");
