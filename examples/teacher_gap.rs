@@ -45,6 +45,7 @@ fn load(dir: &Path) -> anyhow::Result<TrackVla> {
         device: Device::Cpu,
         seed: 0,
         quantize: None,
+        ..Default::default()
     };
     let cfg = TrackVlaConfig::from_file(&dir.join("config.json"))?;
     let tok = tokenizers::Tokenizer::from_file(dir.join("tokenizer.json"))
@@ -210,6 +211,7 @@ fn compare(a: &[String]) -> anyhow::Result<()> {
         device: Device::Cpu,
         seed: 0,
         quantize: None,
+        ..Default::default()
     };
     let model = load_dir(Path::new(&a[2]), &opts)?;
     let (task, episodes, seed) = (task_arg(&a[3])?, a[4].parse()?, a[5].parse()?);

@@ -800,6 +800,7 @@ fn encode(model: &TrackVla, images: &[RgbImage]) -> crate::Result<(Vec<FrameToke
     }
     let t = Instant::now();
     let frames = model.encode_images(images)?.frames()?;
+    model.stage_boundary()?;
     Ok((frames, ms(t)))
 }
 

@@ -85,8 +85,58 @@ pub enum Error {
     NoActionHead,
     #[error("simulator: {0}")]
     Sim(String),
+    #[error("no CUDA driver/device found: {0}")]
+    NoCuda(String),
+    /// The GPU had no memory left for this request (the server answers 503:
+    /// the next, or a smaller batch, may fit).
+    #[error("the GPU is out of memory: {0}")]
+    DeviceOutOfMemory(String),
     #[error("tensor computation failed: {0}")]
-    Candle(#[from] candle_core::Error),
+    Candle(#[source] candle_core::Error),
+}
+
+impl From<candle_core::Error> for Error {
+    /// A device allocation failure becomes [`Error::DeviceOutOfMemory`]; every
+    /// other candle error stays [`Error::Candle`]. CUDA errors reach candle as
+    /// boxed driver / cuBLAS errors, so they are told apart by the status names
+    /// those libraries print (`CUDA_ERROR_OUT_OF_MEMORY`,
+    /// `CUBLAS_STATUS_ALLOC_FAILED`), which a CPU error never contains.
+    fn from(e: candle_core::Error) -> Self {
+        let text = format!("{e}");
+        if is_out_of_memory(&text) {
+            Error::DeviceOutOfMemory(text)
+        } else {
+            Error::Candle(e)
+        }
+    }
+}
+
+/// Whether a candle error's text is a device out-of-memory report.
+fn is_out_of_memory(text: &str) -> bool {
+    [
+        "CUDA_ERROR_OUT_OF_MEMORY",
+        "CUBLAS_STATUS_ALLOC_FAILED",
+        "out of memory",
+    ]
+    .iter()
+    .any(|k| text.contains(k))
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_out_of_memory_is_told_apart_from_other_candle_errors() {
+        let oom = candle_core::Error::Msg(
+            "DriverError(CUDA_ERROR_OUT_OF_MEMORY, \"out of memory\")".into(),
+        );
+        assert!(matches!(Error::from(oom), Error::DeviceOutOfMemory(_)));
+        let cublas = candle_core::Error::Msg("cublas: CUBLAS_STATUS_ALLOC_FAILED".into());
+        assert!(matches!(Error::from(cublas), Error::DeviceOutOfMemory(_)));
+        let shape = candle_core::Error::Msg("shape mismatch in matmul".into());
+        assert!(matches!(Error::from(shape), Error::Candle(_)));
+    }
+}

@@ -7,6 +7,7 @@
 //! - [`model`]: every stage (`preprocess`, `vision`, `pooling`, `projector`,
 //!   `prompt`, `tokenizer`, `llama`, `action_head`, `diffusion`) and
 //!   [`model::TrackVla`], which chains them; [`model::loader`] resolves `--model`.
+//! - [`device`]: `--device` / `--dtype` (`auto`: CUDA and bf16 when present), device sync for timing.
 //! - [`dump`]: the SPEC §3 parity dump.
 //! - [`error`]: the library's typed errors.
 //! - [`control`]: waypoints → (v, ω) pure pursuit, shared by the simulator and robot clients.
@@ -21,6 +22,7 @@ pub mod bench;
 pub mod client;
 pub mod config;
 pub mod control;
+pub mod device;
 pub mod dump;
 pub mod engine;
 pub mod error;

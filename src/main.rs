@@ -1,4 +1,4 @@
-//! `trackvla`: track, vqa, init and serve subcommands.
+//! `trackvla`: track, vqa, init, serve, profile, parity and the other subcommands.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -7,6 +7,8 @@ use std::time::Instant;
 use anyhow::Context;
 use candle_core::DType;
 use clap::{Parser, Subcommand, ValueEnum};
+
+use trackvla::device::DtypeArg;
 
 use trackvla::model::loader::{load_model, LoadOptions};
 use trackvla::model::preprocess::{decode_image, ImageLimits};
@@ -24,10 +26,12 @@ struct Cli {
     cmd: Cmd,
 }
 
+/// Storage dtype of `trackvla init`.
 #[derive(Clone, Copy, ValueEnum)]
 enum Dtype {
     F32,
     F16,
+    Bf16,
 }
 
 impl From<Dtype> for DType {
@@ -35,6 +39,7 @@ impl From<Dtype> for DType {
         match d {
             Dtype::F32 => DType::F32,
             Dtype::F16 => DType::F16,
+            Dtype::Bf16 => DType::BF16,
         }
     }
 }
@@ -44,14 +49,16 @@ struct ModelArgs {
     /// Checkpoint folder, or a preset name (`tiny`, `trackvla-7b`) for random weights.
     #[arg(long, default_value = "weights/tiny")]
     model: String,
-    /// Compute dtype (stored bf16/f16/f32 weights are converted at load).
-    #[arg(long, value_enum, default_value = "f32")]
-    dtype: Dtype,
+    /// Compute dtype; auto: bf16 on CUDA, f32 on the CPU (stored bf16/f16/f32
+    /// weights are converted at load).
+    #[arg(long, value_enum, default_value = "auto")]
+    dtype: DtypeArg,
     /// Quantize the LLM's linear layers at load (q8_0 | q4k).
     #[arg(long, value_enum)]
     quantize: Option<trackvla::model::loader::Quantize>,
-    /// cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
-    #[arg(long, default_value = "cpu")]
+    /// auto (CUDA if present, else CPU), cpu, cuda or cuda:N (CUDA needs a
+    /// build with `--features cuda`, tools/build-cuda.sh).
+    #[arg(long, default_value = "auto")]
     device: String,
 }
 
@@ -119,6 +126,12 @@ enum Cmd {
     VqaEval(trackvla::train::cli::VqaEvalArgs),
     /// Robot client: stream frames, follow the trajectories at 50 Hz (see docs/CLIENT.md).
     Client(trackvla::client::cli::ClientArgs),
+    /// Median per-stage times of one tracking step and one VQA token on any
+    /// model, device and dtype (see docs/PERFORMANCE.md).
+    Profile(trackvla::bench::profile::ProfileArgs),
+    /// The committed PyTorch fixtures checked on a device and dtype (the CPU
+    /// tests' bounds); exits non-zero on a failure.
+    Parity(trackvla::bench::parity::ParityArgs),
     /// Load generator: N emulated robots against a server (see docs/PERFORMANCE.md).
     Bench(trackvla::bench::BenchArgs),
     /// Simulator tools: training datasets, render benchmark (see docs/SIM.md).
@@ -129,16 +142,25 @@ enum Cmd {
 }
 
 fn load(args: &ModelArgs) -> anyhow::Result<TrackVla> {
+    let device = trackvla::device::parse_device(&args.device)?;
     let opts = LoadOptions {
-        dtype: args.dtype.into(),
+        dtype: args.dtype.resolve(&device),
         quantize: args.quantize,
-        device: trackvla::model::loader::parse_device(&args.device)?,
+        device,
         ..Default::default()
     };
     let t = Instant::now();
-    let m =
+    let mut m =
         load_model(&args.model, &opts).with_context(|| format!("loading model {}", args.model))?;
-    tracing::info!(model = %args.model, secs = t.elapsed().as_secs_f64(), "model loaded");
+    tracing::info!(
+        model = %args.model,
+        secs = t.elapsed().as_secs_f64(),
+        device = %trackvla::engine::device_name(m.device()),
+        dtype = m.dtype().as_str(),
+        "model loaded"
+    );
+    // The CLI prints stage times: make them device times.
+    m.set_synced_timing(true);
     Ok(m)
 }
 
@@ -173,6 +195,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let decode = ms(t0);
             let t1 = Instant::now();
             let enc = m.encode_images(&images)?;
+            m.stage_boundary()?;
             let vision = ms(t1);
             let toks = enc.frames()?;
             let (current, history) = toks.split_last().context("no frames")?;
@@ -256,6 +279,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::PretrainTower(args) => trackvla::train::tower::pretrain_tower_main(args)?,
         Cmd::VqaEval(args) => trackvla::train::cli::vqa_eval_main(args)?,
         Cmd::Client(args) => trackvla::client::cli::client_main(args)?,
+        Cmd::Profile(args) => trackvla::bench::profile::profile_main(args)?,
+        Cmd::Parity(args) => trackvla::bench::parity::parity_main(args)?,
         Cmd::Bench(args) => trackvla::bench::bench_main(args)?,
         Cmd::Sim { cmd } => trackvla::sim::cli::run_sim(cmd)?,
     }

@@ -97,6 +97,12 @@ impl Weights {
     /// at small widths: with 0.02 every attention logit of a 128-wide model
     /// starts near zero and attention stays uniform for hundreds of steps.
     pub fn random_init(seed: u64, dtype: DType, device: &Device, fan_in: bool) -> Self {
+        if !device.is_cpu() {
+            // Seeds the device generator that draws GPU weights (see `load`).
+            if let Err(e) = device.set_seed(seed) {
+                tracing::warn!(error = %e, "cannot seed the device's generator");
+            }
+        }
         Self {
             backend: Backend::Vars {
                 map: VarMap::new(),
@@ -358,6 +364,17 @@ impl Weights {
                     return Ok(v.as_tensor().clone());
                 }
                 let n = shape.elem_count();
+                if let (Init::Normal(std), false) = (init, self.device.is_cpu()) {
+                    // On a GPU the device's seeded generator draws the values
+                    // (cuRAND: the 7B preset in seconds instead of minutes of
+                    // ChaCha on one core); they differ from the CPU's.
+                    let t = Tensor::randn(0f32, std as f32, shape.clone(), &self.device)?
+                        .to_dtype(self.dtype)?;
+                    let var = Var::from_tensor(&t)?;
+                    let t = var.as_tensor().clone();
+                    data.insert(name.to_string(), var);
+                    return Ok(t);
+                }
                 let values: Vec<f32> = match init {
                     Init::Ones => vec![1.0; n],
                     Init::Zeros => vec![0.0; n],

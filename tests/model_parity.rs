@@ -1,7 +1,9 @@
 //! Every SPEC §3 dump tensor and the VQA token ids against the PyTorch
 //! references of `tools/gen_fixtures.py` (transformers, timm, torch pooling,
 //! diffusers schedule, a direct transcription of the head). Tolerance: max
-//! relative error (max |Δ| / max |ref|) ≤ 1e-4 in f32; f16 compute ≤ 3e-2.
+//! relative error (max |Δ| / max |ref|) ≤ 1e-4 in f32; f16 compute ≤ 3e-2;
+//! bf16 compute ≤ 0.15 (`trackvla::bench::parity::bound`, which `trackvla
+//! parity` applies on any device).
 
 mod common;
 
@@ -66,7 +68,12 @@ fn check_track(name: &str, dtype: DType, tol: f32) {
         };
         assert_close(&format!("{name} {key}"), &dump[key], want, tol);
     }
-    // The best anchor is the fixture's (scores are far enough apart in these fixtures).
+    // The best anchor is the fixture's (scores are far enough apart in these
+    // fixtures for f32 and f16; bf16's error is of the order of the gaps, so
+    // there the scores' bound above is the check).
+    if dtype == DType::BF16 {
+        return;
+    }
     let want_best = exp["action.scores"]
         .argmax(0)
         .unwrap()
@@ -151,6 +158,16 @@ fn bf16_sharded_checkpoint_f32_compute() {
 #[test]
 fn bf16_sharded_checkpoint_f16_compute() {
     check_track("bf16_track", DType::F16, 3e-2);
+}
+
+#[test]
+fn bf16_sharded_checkpoint_bf16_compute() {
+    // The default compute dtype on CUDA; on the CPU it is chosen explicitly.
+    check_track(
+        "bf16_track",
+        DType::BF16,
+        trackvla::bench::parity::bound(DType::BF16),
+    );
 }
 
 fn check_vqa(name: &str) {

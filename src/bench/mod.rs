@@ -17,7 +17,9 @@
 
 mod attacks;
 pub mod hostile;
+pub mod parity;
 mod plot;
+pub mod profile;
 pub mod rss;
 pub mod soak;
 mod step;

@@ -58,6 +58,7 @@ pub fn time_track_step(
             .frames()?
             .pop()
             .ok_or_else(|| crate::Error::Invalid("no frame".into()))?;
+        model.stage_boundary()?;
         vis.push(ms(t1));
         let out = model.track(history, &cur, instruction, noise)?;
         llm.push(out.times.llm_ms);

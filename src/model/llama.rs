@@ -55,7 +55,9 @@ impl Rotary {
     }
 }
 
-/// Keys and values of the positions seen so far, one entry per layer.
+/// Keys and values of the positions seen so far, one entry per layer, each
+/// `(B, KV, T, hd)` in f32 whatever the compute dtype (the attention scores
+/// and softmax run in f32; storing them so converts each position once).
 #[derive(Clone, Default)]
 pub struct KvCache {
     layers: Vec<Option<(Tensor, Tensor)>>,
@@ -177,6 +179,11 @@ impl Attention {
         let mut k = rot.apply(&k, pos)?;
         let mut v = v.contiguous()?;
         if let Some(cache) = cache {
+            // The cache holds keys and values in the attention's f32, so a
+            // decode step converts only its own new position, not the whole
+            // cache again (the attention reads k and v in f32 either way).
+            k = k.to_dtype(DType::F32)?;
+            v = v.to_dtype(DType::F32)?;
             if let Some((ck, cv)) = cache.as_ref() {
                 k = Tensor::cat(&[ck, &k], 2)?;
                 v = Tensor::cat(&[cv, &v], 2)?;
@@ -626,16 +633,19 @@ impl Llama {
         let mut out = Vec::new();
         for _ in 0..max_new {
             let last = h.get(0)?.narrow(0, h.dim(1)? - 1, 1)?;
-            let next = self
-                .logits(&last)?
-                .squeeze(0)?
-                .argmax(D::Minus1)?
-                .to_scalar::<u32>()?;
+            // `()` u32 on the model's device; it feeds the next step's
+            // embedding lookup there, so the only host read per token is the
+            // id itself (for the EOS check and the answer).
+            let next_t = self.logits(&last)?.squeeze(0)?.argmax(D::Minus1)?;
+            let next = next_t.to_scalar::<u32>()?;
             out.push(next);
             if next == self.cfg.eos_token_id || out.len() == max_new {
                 break;
             }
-            let e = self.embed(&[next])?.unsqueeze(0)?;
+            let e = self
+                .embed_tokens
+                .forward(&next_t.reshape(1)?)?
+                .unsqueeze(0)?;
             h = self.forward_embeds(&e, &mut cache)?;
         }
         Ok(out)

@@ -35,24 +35,28 @@ pub struct LoadOptions {
     pub seed: u64,
     /// Quantize the LLM's linear layers after loading.
     pub quantize: Option<Quantize>,
+    /// Use only the first N vision blocks (profiling: per-layer cost at full
+    /// width without the memory of every layer); `None` = the config's.
+    pub vision_layers: Option<usize>,
+    /// Use only the first N LLM layers (as `vision_layers`).
+    pub llm_layers: Option<usize>,
 }
 
-/// Parses `cpu`, `cuda` or `cuda:N` (`--device`); CUDA needs the `cuda` cargo feature.
-pub fn parse_device(s: &str) -> Result<Device> {
-    match s {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => Ok(Device::new_cuda(0)?),
-        _ => match s
-            .strip_prefix("cuda:")
-            .and_then(|n| n.parse::<usize>().ok())
-        {
-            Some(n) => Ok(Device::new_cuda(n)?),
-            None => Err(Error::Invalid(format!(
-                "device `{s}`: use cpu, cuda or cuda:N"
-            ))),
-        },
+impl LoadOptions {
+    /// `cfg` with the layer counts of [`LoadOptions::vision_layers`] /
+    /// [`LoadOptions::llm_layers`] (each at most the config's own).
+    pub fn truncate(&self, mut cfg: TrackVlaConfig) -> TrackVlaConfig {
+        if let Some(n) = self.vision_layers {
+            cfg.vision.num_layers = n.min(cfg.vision.num_layers);
+        }
+        if let Some(n) = self.llm_layers {
+            cfg.llm.num_hidden_layers = n.min(cfg.llm.num_hidden_layers);
+        }
+        cfg
     }
 }
+
+pub use crate::device::parse_device;
 
 /// Quantized LLM weights (`--quantize`).
 #[derive(
@@ -82,6 +86,8 @@ impl Default for LoadOptions {
             device: Device::Cpu,
             seed: 0,
             quantize: None,
+            vision_layers: None,
+            llm_layers: None,
         }
     }
 }
@@ -281,7 +287,7 @@ pub fn load_model(model: &str, opts: &LoadOptions) -> Result<TrackVla> {
     let mut m = if path.is_dir() {
         load_dir(path, opts)?
     } else if let Some(cfg) = TrackVlaConfig::preset(model) {
-        load_random(cfg, opts)?
+        load_random(opts.truncate(cfg), opts)?
     } else {
         return Err(Error::UnknownModel(model.to_string()));
     };
@@ -337,6 +343,7 @@ pub fn load_dir(dir: &Path, opts: &LoadOptions) -> Result<TrackVla> {
     } else {
         llava_config(&raw, &weights, &origin)?
     };
+    let config = opts.truncate(config);
     let bytes = weights.file_bytes();
     if bytes > 256 << 20 {
         let bar = indicatif::ProgressBar::new(weights.len() as u64);

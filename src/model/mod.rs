@@ -209,6 +209,9 @@ pub struct TrackVla {
     prompts: PromptBuilder,
     device: Device,
     dtype: DType,
+    /// Synchronise the device at stage boundaries so that stage times are
+    /// device times ([`TrackVla::set_synced_timing`]).
+    synced_timing: bool,
     /// The trainable variables when the weights are random / being trained.
     vars: Option<candle_nn::VarMap>,
 }
@@ -278,6 +281,7 @@ impl TrackVla {
             prompts,
             device: weights.device().clone(),
             dtype: weights.dtype(),
+            synced_timing: false,
             vars: weights.var_map().cloned(),
             config,
         })
@@ -289,6 +293,32 @@ impl TrackVla {
     pub fn dtype(&self) -> DType {
         self.dtype
     }
+    /// Makes stage times true device times: with `on`, every stage boundary
+    /// ([`TrackVla::stage_boundary`]) waits for the device's queued work. On a
+    /// GPU kernels run asynchronously, so without it a stage's time is the
+    /// time to queue its kernels and the next stage that reads a result pays
+    /// for them (vision work is counted as LLM time). Costs a little
+    /// throughput on a GPU (the host stops queueing ahead), nothing on the CPU;
+    /// off by default, on for `trackvla track`, `profile` and `serve
+    /// --synced-timing`.
+    pub fn set_synced_timing(&mut self, on: bool) {
+        self.synced_timing = on;
+    }
+
+    /// Whether stage boundaries synchronise the device.
+    pub fn synced_timing(&self) -> bool {
+        self.synced_timing
+    }
+
+    /// The end of a timed stage: waits for the device when synced timing is
+    /// on (see [`TrackVla::set_synced_timing`]), else returns at once.
+    pub fn stage_boundary(&self) -> Result<()> {
+        if self.synced_timing {
+            crate::device::synchronize(&self.device)?;
+        }
+        Ok(())
+    }
+
     pub fn can_track(&self) -> bool {
         self.action_head.is_some()
     }
@@ -315,16 +345,18 @@ impl TrackVla {
         &self.llm
     }
 
-    /// Decoded RGB frames → pixel values `(F, 3, S, S)`.
+    /// Decoded RGB frames → pixel values `(F, 3, S, S)` on the model's
+    /// device. The frames are normalised and stacked in host memory and go to
+    /// the device in one copy (one transfer per batch, not per frame).
     pub fn preprocess(&self, images: &[RgbImage]) -> Result<Tensor> {
         if images.is_empty() {
             return Err(Error::Invalid("at least one frame is needed".into()));
         }
         let px = images
             .iter()
-            .map(|im| self.preprocessor.forward(im, &self.device))
+            .map(|im| self.preprocessor.forward(im, &Device::Cpu))
             .collect::<Result<Vec<_>>>()?;
-        Ok(Tensor::stack(&px, 0)?)
+        Ok(Tensor::stack(&px, 0)?.to_device(&self.device)?)
     }
 
     /// Pixel values `(F, 3, S, S)` → patch features and pooled tokens.
@@ -507,7 +539,7 @@ impl TrackVla {
         let h = h.ok_or_else(|| Error::Invalid("empty batch".into()))?;
         let l = h.dim(1)?;
         let cond = h.narrow(1, l - 1, 1)?.squeeze(1)?;
-        self.device.synchronize()?;
+        self.stage_boundary()?;
         let llm_ms = ms(t0);
         if deadline.is_some_and(|d| Instant::now() >= d) {
             return Err(Error::DeadlineExceeded {
@@ -521,7 +553,7 @@ impl TrackVla {
             .map(|r| self.noise(&r.noise))
             .collect::<Result<Vec<_>>>()?;
         let out = head.sample(&cond, &Tensor::stack(&noises, 0)?)?;
-        self.device.synchronize()?;
+        self.stage_boundary()?;
         let action_ms = ms(t1);
         let mut res = Vec::with_capacity(reqs.len());
         for (b, ((prompt, input_embeds), noise)) in

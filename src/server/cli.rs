@@ -5,14 +5,12 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
-use candle_core::DType;
-
 use super::{run, AppState, Rate, ServerConfig};
 use crate::engine::EngineConfig;
 use crate::model::loader::{load_model, LoadOptions};
 use crate::model::preprocess::ImageLimits;
 use crate::model::TrackVla;
+use anyhow::Context;
 
 /// The shipped tiny checkpoint (`weights/tiny`), embedded so `trackvla serve`
 /// works from any directory.
@@ -24,12 +22,6 @@ const MAX_SECS: u64 = 86_400;
 /// Where the default model is looked for first (relative to the working dir).
 const TINY_DIR: &str = "weights/tiny";
 
-#[derive(Clone, Copy, Debug, clap::ValueEnum)]
-pub enum ServeDtype {
-    F32,
-    F16,
-}
-
 /// Flags of `trackvla serve`.
 #[derive(clap::Args, Debug)]
 pub struct ServeArgs {
@@ -37,15 +29,21 @@ pub struct ServeArgs {
     /// weights. Default: the tiny checkpoint of `weights/tiny` (embedded).
     #[arg(long)]
     pub model: Option<String>,
-    /// Compute dtype.
-    #[arg(long, value_enum, default_value = "f32")]
-    pub dtype: ServeDtype,
+    /// Compute dtype; auto: bf16 on CUDA, f32 on the CPU.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub dtype: crate::device::DtypeArg,
     /// Quantize the LLM's linear layers at load.
     #[arg(long, value_enum)]
     pub quantize: Option<crate::model::loader::Quantize>,
-    /// cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
-    #[arg(long, default_value = "cpu")]
+    /// auto (CUDA if present, else CPU), cpu, cuda or cuda:N (CUDA needs a
+    /// build with `--features cuda`).
+    #[arg(long, default_value = "auto")]
     pub device: String,
+    /// Synchronise the device at stage boundaries so that `timing_ms` and the
+    /// stage metrics are device times (costs some GPU throughput; no effect on
+    /// the CPU).
+    #[arg(long)]
+    pub synced_timing: bool,
     /// Address to listen on (`HOST:PORT`; port 0 picks a free one).
     #[arg(long, env = "TRACKVLA_ADDR", default_value = "127.0.0.1:8080")]
     pub addr: String,
@@ -272,13 +270,11 @@ fn load(args: &ServeArgs) -> anyhow::Result<(TrackVla, String)> {
         Some(m) => m.clone(),
         None => default_model_dir()?.display().to_string(),
     };
+    let device = crate::device::parse_device(&args.device)?;
     let opts = LoadOptions {
-        dtype: match args.dtype {
-            ServeDtype::F32 => DType::F32,
-            ServeDtype::F16 => DType::F16,
-        },
+        dtype: args.dtype.resolve(&device),
         quantize: args.quantize,
-        device: crate::model::loader::parse_device(&args.device)?,
+        device,
         ..Default::default()
     };
     let spinner = indicatif::ProgressBar::new_spinner();
@@ -287,7 +283,8 @@ fn load(args: &ServeArgs) -> anyhow::Result<(TrackVla, String)> {
     let t = Instant::now();
     let m = load_model(&name, &opts).with_context(|| format!("loading model {name}"));
     spinner.finish_and_clear();
-    let m = m?;
+    let mut m = m?;
+    m.set_synced_timing(args.synced_timing);
     tracing::info!(
         model = %name,
         secs = t.elapsed().as_secs_f64(),

@@ -116,6 +116,12 @@ impl From<Error> for ApiError {
                     .with_retry_after(1)
             }
             Error::NoActionHead => Self::new(StatusCode::NOT_IMPLEMENTED, "cannot_track", msg),
+            Error::DeviceOutOfMemory(_) => Self::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "device_out_of_memory",
+                format!("{msg}; retry shortly (fewer sessions at once need less)"),
+            )
+            .with_retry_after(1),
             _ => Self::internal(msg),
         }
     }
