@@ -139,4 +139,19 @@ mod tests {
         let shape = candle_core::Error::Msg("shape mismatch in matmul".into());
         assert!(matches!(Error::from(shape), Error::Candle(_)));
     }
+
+    #[test]
+    fn device_out_of_memory_is_a_503_with_retry_after() {
+        let api = crate::server::ApiError::from(Error::DeviceOutOfMemory(
+            "CUDA_ERROR_OUT_OF_MEMORY".into(),
+        ));
+        assert_eq!(api.status, axum::http::StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(api.code, "device_out_of_memory");
+        assert_eq!(api.retry_after_s, Some(1));
+        // Through the engine's error type as well (how routes receive it).
+        let api = crate::server::ApiError::from(crate::engine::EngineError::Model(
+            Error::DeviceOutOfMemory("x".into()),
+        ));
+        assert_eq!(api.status, axum::http::StatusCode::SERVICE_UNAVAILABLE);
+    }
 }

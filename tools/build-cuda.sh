@@ -52,7 +52,10 @@ log() { echo "build-cuda.sh: $*" >&2; }
 if [ ! -f "$stamp" ]; then
   log "installing the CUDA 13.0 wheels into $cache (once, ≈ 1.2 GB)"
   mkdir -p "$cache"
-  [ -x "$cache/venv/bin/pip" ] || "$python" -m venv "$cache/venv"
+  if [ ! -x "$cache/venv/bin/pip" ] && ! "$python" -m venv "$cache/venv"; then
+    log "'$python -m venv' failed: install python3 with venv (Debian: apt-get install python3-venv), or set PYTHON"
+    exit 1
+  fi
   "$cache/venv/bin/pip" install --quiet --disable-pip-version-check "${wheels[@]}"
 fi
 cu=$(ls -d "$cache"/venv/lib/python3*/site-packages/nvidia/cu13 2>/dev/null | head -n1)

@@ -49,9 +49,10 @@ pub struct ProfileArgs {
     #[arg(long, default_value_t = 5)]
     pub repeat: usize,
     /// Tracking requests (sessions) run as one batch through the LLM and head;
-    /// the vision stage encodes this many new frames in one call.
-    #[arg(long, default_value_t = 1)]
-    pub batch: usize,
+    /// the vision stage encodes this many new frames in one call. A list
+    /// (`1,8`) profiles each size on the model loaded once (one report each).
+    #[arg(long = "batch", value_delimiter = ',', default_value = "1")]
+    pub batches: Vec<usize>,
     /// Seed of a preset's random weights.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -145,11 +146,12 @@ pub fn peak_rss_mib() -> f64 {
         .map_or(0.0, |kib| kib / 1024.0)
 }
 
-/// Loads the model of `args` and measures every stage (see the module doc).
-pub fn profile(args: &ProfileArgs) -> Result<ProfileReport> {
-    if args.repeat == 0 || args.batch == 0 {
+/// Loads the model of `args` once and measures every stage for each batch
+/// size (see the module doc), one report per size.
+pub fn profile(args: &ProfileArgs) -> Result<Vec<ProfileReport>> {
+    if args.repeat == 0 || args.batches.is_empty() || args.batches.contains(&0) {
         return Err(Error::Invalid(
-            "--repeat and --batch must be at least 1".into(),
+            "--repeat and every --batch size must be at least 1".into(),
         ));
     }
     let device = crate::device::parse_device(&args.device)?;
@@ -166,17 +168,30 @@ pub fn profile(args: &ProfileArgs) -> Result<ProfileReport> {
     crate::device::synchronize(m.device())?;
     let load_s = t.elapsed().as_secs_f64();
     m.set_synced_timing(true);
-    let (repeat, batch) = (args.repeat, args.batch);
+    args.batches
+        .iter()
+        .map(|&batch| profile_batch(&m, args, batch, load_s))
+        .collect()
+}
+
+/// The stages of one batch size on a loaded model.
+fn profile_batch(
+    m: &TrackVla,
+    args: &ProfileArgs,
+    batch: usize,
+    load_s: f64,
+) -> Result<ProfileReport> {
+    let repeat = args.repeat;
 
     let jpeg = camera_jpeg()?;
-    let decode_ms = timed(&m, repeat, || {
+    let decode_ms = timed(m, repeat, || {
         let img = decode_image(&jpeg, ImageLimits::default())?;
         m.preprocess(std::slice::from_ref(&img))
     })?;
     let img = decode_image(&jpeg, ImageLimits::default())?;
     let images = vec![img; batch];
     let px = m.preprocess(&images)?;
-    let vision_ms = timed(&m, repeat, || m.encode_pixels(px.clone()))?;
+    let vision_ms = timed(m, repeat, || m.encode_pixels(px.clone()))?;
     let frames = m.encode_pixels(px.clone())?.frames()?;
     let current = frames
         .first()
@@ -189,7 +204,7 @@ pub fn profile(args: &ProfileArgs) -> Result<ProfileReport> {
     let prompt = m.prompts().track(history.len(), instruction)?;
     let coarse: Vec<&Tensor> = history.iter().map(|h| h.coarse()).collect();
 
-    let projector_ms = timed(&m, repeat, || {
+    let projector_ms = timed(m, repeat, || {
         (0..batch)
             .map(|_| m.input_embeds(&prompt, &coarse, Some(&current.fine)))
             .collect::<Result<Vec<_>>>()
@@ -197,7 +212,7 @@ pub fn profile(args: &ProfileArgs) -> Result<ProfileReport> {
     let embeds = (0..batch)
         .map(|_| m.input_embeds(&prompt, &coarse, Some(&current.fine)))
         .collect::<Result<Vec<_>>>()?;
-    let llm_prefill_ms = timed(&m, repeat, || m.llm().forward_sequences(&embeds))?;
+    let llm_prefill_ms = timed(m, repeat, || m.llm().forward_sequences(&embeds))?;
     let head_ms = match m.action_head() {
         Some(head) => {
             let cond = Tensor::zeros((batch, m.config.llm.hidden_size), m.dtype(), m.device())?;
@@ -205,12 +220,12 @@ pub fn profile(args: &ProfileArgs) -> Result<ProfileReport> {
                 .map(|b| m.noise(&Noise::Seed(b as u64)))
                 .collect::<Result<Vec<_>>>()?;
             let noise = Tensor::stack(&noise, 0)?;
-            timed(&m, repeat, || head.sample(&cond, &noise))?
+            timed(m, repeat, || head.sample(&cond, &noise))?
         }
         None => 0.0,
     };
     let track_step_ms = if m.can_track() {
-        timed(&m, repeat, || {
+        timed(m, repeat, || {
             let img = decode_image(&jpeg, ImageLimits::default())?;
             let mut new = vec![img];
             new.extend(images.iter().skip(1).cloned());
@@ -235,7 +250,7 @@ pub fn profile(args: &ProfileArgs) -> Result<ProfileReport> {
         let prefix = embeds[0].unsqueeze(0)?;
         m.llm().forward_embeds(&prefix, &mut cache)?;
         let tok = m.llm().embed(&[29889])?.unsqueeze(0)?;
-        timed(&m, repeat, || {
+        timed(m, repeat, || {
             let mut c = cache.clone();
             let h = m.llm().forward_embeds(&tok, &mut c)?;
             Ok(m.llm().logits(&h)?.argmax(candle_core::D::Minus1)?)
@@ -268,9 +283,15 @@ pub fn profile(args: &ProfileArgs) -> Result<ProfileReport> {
 
 /// `trackvla profile`: [`profile`] printed as JSON or a table.
 pub fn profile_main(args: ProfileArgs) -> anyhow::Result<()> {
-    let r = profile(&args)?;
-    if args.json {
-        println!("{}", serde_json::to_string(&r)?);
+    for r in profile(&args)? {
+        print_report(&r, args.json)?;
+    }
+    Ok(())
+}
+
+fn print_report(r: &ProfileReport, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(r)?);
         return Ok(());
     }
     println!(
