@@ -54,6 +54,9 @@ enum Backend {
         rng: Box<Mutex<rand_chacha::ChaCha8Rng>>,
         /// Linear weights drawn N(0, 1/fan_in) instead of N(0, 0.02²).
         fan_in: bool,
+        /// Inference only: tensors are handed out detached (no autograd graph,
+        /// the inference kernels) and [`Weights::var_map`] is `None`.
+        frozen: bool,
     },
     /// Shapes only: every tensor is a broadcast zero (no memory), and its
     /// element count is recorded, to count a configuration's parameters.
@@ -96,6 +99,19 @@ impl Weights {
     /// N(0, 1/fan_in) (unit-variance activations), the start training needs
     /// at small widths: with 0.02 every attention logit of a 128-wide model
     /// starts near zero and attention stays uniform for hundreds of steps.
+    /// Seeded random weights for inference (`--model tiny|trackvla-7b`): the
+    /// values of [`Weights::random`], as plain tensors. Variables would route
+    /// every op through the differentiable training path and keep every
+    /// intermediate of a forward alive in its graph (GPU memory of a 7B
+    /// prefill), which a served or profiled model never needs.
+    pub fn random_frozen(seed: u64, dtype: DType, device: &Device) -> Self {
+        let mut w = Self::random_init(seed, dtype, device, false);
+        if let Backend::Vars { frozen, .. } = &mut w.backend {
+            *frozen = true;
+        }
+        w
+    }
+
     pub fn random_init(seed: u64, dtype: DType, device: &Device, fan_in: bool) -> Self {
         if !device.is_cpu() {
             // Seeds the device generator that draws GPU weights (see `load`).
@@ -108,6 +124,7 @@ impl Weights {
                 map: VarMap::new(),
                 rng: Box::new(Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(seed))),
                 fan_in,
+                frozen: false,
             },
             dtype,
             device: device.clone(),
@@ -147,6 +164,7 @@ impl Weights {
     /// The variables of random weights (None for file-backed weights).
     pub fn var_map(&self) -> Option<&VarMap> {
         match &self.backend {
+            Backend::Vars { frozen: true, .. } => None,
             Backend::Vars { map, .. } => Some(map),
             _ => None,
         }
@@ -347,7 +365,10 @@ impl Weights {
                     .reshape(vec![1; shape.rank()])?
                     .broadcast_as(shape.clone())?)
             }
-            Backend::Vars { map, rng, .. } => {
+            Backend::Vars {
+                map, rng, frozen, ..
+            } => {
+                let hand_out = |t: Tensor| if *frozen { t.detach() } else { t };
                 let data = map.data();
                 let mut data = data
                     .lock()
@@ -361,7 +382,7 @@ impl Weights {
                             actual: v.dims().to_vec(),
                         });
                     }
-                    return Ok(v.as_tensor().clone());
+                    return Ok(hand_out(v.as_tensor().clone()));
                 }
                 let n = shape.elem_count();
                 if let (Init::Normal(std), false) = (init, self.device.is_cpu()) {
@@ -373,7 +394,7 @@ impl Weights {
                     let var = Var::from_tensor(&t)?;
                     let t = var.as_tensor().clone();
                     data.insert(name.to_string(), var);
-                    return Ok(t);
+                    return Ok(hand_out(t));
                 }
                 let values: Vec<f32> = match init {
                     Init::Ones => vec![1.0; n],
@@ -392,7 +413,7 @@ impl Weights {
                 let var = Var::from_tensor(&t)?;
                 let t = var.as_tensor().clone();
                 data.insert(name.to_string(), var);
-                Ok(t)
+                Ok(hand_out(t))
             }
         }
     }

@@ -3,7 +3,7 @@
 //! embeddings, returns the final hidden states (after the last RMSNorm), and
 //! keeps an explicit per-request KV cache.
 
-use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
+use candle_core::quantized::{GgmlDType, QMatMul, QStorage, QTensor};
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Embedding, Linear};
 
@@ -101,7 +101,12 @@ impl Proj {
         let Proj::Dense(l) = self else {
             return Ok(None);
         };
-        let w = l.weight().to_dtype(DType::F32)?;
+        // Quantized on the host: candle's CUDA quantizer copies the f32 weight
+        // to the host and quantizes there anyway. Copying the stored
+        // (bf16/f16) weight instead halves that transfer and needs no f32
+        // copy in GPU memory; the blocks then go to the device in one upload.
+        let device = l.weight().device().clone();
+        let w = l.weight().to_device(&Device::Cpu)?.to_dtype(DType::F32)?;
         let in_dim = w.dim(1)?;
         let kind = if in_dim.is_multiple_of(kind.block_size()) {
             kind
@@ -111,6 +116,13 @@ impl Proj {
             return Ok(None);
         };
         let q = QTensor::quantize(&w, kind)?;
+        let q = match device {
+            Device::Cpu => q,
+            _ => QTensor::new(
+                QStorage::from_data(q.data()?, &device, kind)?,
+                q.shape().clone(),
+            )?,
+        };
         *self = Proj::Quant(QMatMul::from_qtensor(q)?);
         Ok(Some(kind))
     }

@@ -281,13 +281,18 @@ fn llava_config(v: &Value, w: &Weights, origin: &str) -> Result<TrackVlaConfig> 
     Ok(cfg)
 }
 
-/// Loads a model from a folder or a preset name (then quantizes the LLM if asked).
+/// Loads a model for inference from a folder or a preset name (seeded random
+/// weights as plain tensors, [`Weights::random_frozen`]), then quantizes the
+/// LLM if asked.
 pub fn load_model(model: &str, opts: &LoadOptions) -> Result<TrackVla> {
     let path = Path::new(model);
     let mut m = if path.is_dir() {
         load_dir(path, opts)?
     } else if let Some(cfg) = TrackVlaConfig::preset(model) {
-        load_random(opts.truncate(cfg), opts)?
+        let tok = tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER)
+            .map_err(|e| Error::Tokenizer(e.to_string()))?;
+        let weights = Weights::random_frozen(opts.seed, opts.dtype, &opts.device);
+        TrackVla::from_weights(opts.truncate(cfg), &weights, tok)?
     } else {
         return Err(Error::UnknownModel(model.to_string()));
     };
