@@ -93,6 +93,10 @@ pub struct ProfileReport {
     pub vqa_token_ms: f64,
     /// Peak resident set of the process (VmHWM), MiB.
     pub peak_rss_mib: f64,
+    /// GPU memory in use (total − free, the driver's count: this process's
+    /// context and pool included, and any other process's), the largest of
+    /// the readings after each stage, MiB; `None` on the CPU.
+    pub gpu_used_mib: Option<f64>,
     /// `RAYON_NUM_THREADS` when set (CPU runs).
     pub threads: Option<usize>,
 }
@@ -126,11 +130,23 @@ fn timed<T>(m: &TrackVla, repeat: usize, mut f: impl FnMut() -> Result<T>) -> Re
     let mut v = Vec::with_capacity(repeat);
     for _ in 0..repeat {
         let t = Instant::now();
-        f()?;
+        let out = f()?;
         crate::device::synchronize(m.device())?;
         v.push(crate::elapsed_ms(t));
+        // The outputs are still alive here: the reading includes them.
+        GPU_USED_MAX.with(|g| {
+            if let Some(u) = gpu_used_mib(m.device()) {
+                g.set(g.get().max(u));
+            }
+        });
+        drop(out);
     }
     Ok(median(v))
+}
+
+thread_local! {
+    /// The largest [`gpu_used_mib`] reading of this thread's [`timed`] runs.
+    static GPU_USED_MAX: std::cell::Cell<f64> = const { std::cell::Cell::new(0.0) };
 }
 
 /// Peak resident set (VmHWM) of this process in MiB; 0 where unknown.
@@ -144,6 +160,17 @@ pub fn peak_rss_mib() -> f64 {
                 .and_then(|k| k.parse::<f64>().ok())
         })
         .map_or(0.0, |kib| kib / 1024.0)
+}
+
+/// GPU memory in use on `device` (total − free), MiB; `None` off CUDA.
+pub fn gpu_used_mib(device: &candle_core::Device) -> Option<f64> {
+    #[cfg(feature = "cuda")]
+    if let candle_core::Device::Cuda(d) = device {
+        let (free, total) = d.cuda_stream().context().mem_get_info().ok()?;
+        return Some(total.saturating_sub(free) as f64 / (1u64 << 20) as f64);
+    }
+    let _ = device;
+    None
 }
 
 /// Loads the model of `args` once and measures every stage for each batch
@@ -182,6 +209,7 @@ fn profile_batch(
     load_s: f64,
 ) -> Result<ProfileReport> {
     let repeat = args.repeat;
+    GPU_USED_MAX.with(|g| g.set(0.0));
 
     let jpeg = camera_jpeg()?;
     let decode_ms = timed(m, repeat, || {
@@ -275,6 +303,7 @@ fn profile_batch(
         track_step_ms,
         vqa_token_ms,
         peak_rss_mib: peak_rss_mib(),
+        gpu_used_mib: gpu_used_mib(m.device()).map(|now| GPU_USED_MAX.with(|g| g.get()).max(now)),
         threads: std::env::var("RAYON_NUM_THREADS")
             .ok()
             .and_then(|v| v.parse().ok()),
@@ -318,8 +347,12 @@ fn print_report(r: &ProfileReport, json: bool) -> anyhow::Result<()> {
         println!("  {name:<24} {v:>10.2} ms");
     }
     println!(
-        "  load {:.1} s, peak RSS {:.0} MiB",
-        r.load_s, r.peak_rss_mib
+        "  load {:.1} s, peak RSS {:.0} MiB{}",
+        r.load_s,
+        r.peak_rss_mib,
+        r.gpu_used_mib.map_or(String::new(), |g| format!(
+            ", GPU memory in use ≤ {g:.0} MiB"
+        ))
     );
     Ok(())
 }
