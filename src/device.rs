@@ -104,7 +104,8 @@ fn cuda(n: usize) -> Result<Device> {
     match std::panic::catch_unwind(|| Device::new_cuda(n)) {
         Ok(Ok(d)) => Ok(d),
         Ok(Err(e)) => Err(Error::NoCuda(format!(
-            "cuda:{n}: {e} (is an NVIDIA driver ≥ 580 installed and the GPU visible? check nvidia-smi)"
+            "cuda:{n}: {} (is an NVIDIA driver ≥ 580 installed and the GPU visible? check nvidia-smi)",
+            crate::error::candle_message(&e)
         ))),
         Err(p) => Err(Error::NoCuda(format!(
             "cuda:{n}: {} (is an NVIDIA driver ≥ 580 installed and the GPU visible? check nvidia-smi)",

@@ -102,12 +102,21 @@ impl From<candle_core::Error> for Error {
     /// those libraries print (`CUDA_ERROR_OUT_OF_MEMORY`,
     /// `CUBLAS_STATUS_ALLOC_FAILED`), which a CPU error never contains.
     fn from(e: candle_core::Error) -> Self {
-        let text = format!("{e}");
+        let text = candle_message(&e);
         if is_out_of_memory(&text) {
             Error::DeviceOutOfMemory(text)
         } else {
             Error::Candle(e)
         }
+    }
+}
+
+/// A candle error's message without the backtrace candle appends when
+/// `RUST_BACKTRACE` is set (for messages meant for a person).
+pub fn candle_message(e: &candle_core::Error) -> String {
+    match e {
+        candle_core::Error::WithBacktrace { inner, .. } => candle_message(inner),
+        e => e.to_string(),
     }
 }
 
