@@ -24,7 +24,8 @@
 # the binary's CPU path are checked on every change. On a GPU machine run it without --cpu.
 #
 # Environment: OUT (results), TRACKVLA_BIN, TRACKVLA_CUDA_LIBS (a folder holding libcublas.so.13
-# etc., searched first), GPU_CHECK_BENCH_SECS (seconds per bench run; 20, --cpu 4).
+# etc., searched first), GPU_CHECK_BENCH_SECS (seconds per bench run; 20, --cpu 4),
+# GPU_CHECK_BUILT_CAP (the CUDA_COMPUTE_CAP of the build, default 90; only for the error hint).
 set -uo pipefail
 repo=$(cd "$(dirname "$0")/.." && pwd)
 cd "$repo" || exit 1
@@ -33,7 +34,7 @@ bin=${TRACKVLA_BIN:-}
 for a in "$@"; do
   case $a in
     --cpu) mode=cpu ;;
-    -h|--help) sed -n '2,27p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
     -*) echo "gpu-check.sh: unknown flag $a" >&2; exit 2 ;;
     *) bin=$a ;;
   esac
@@ -83,8 +84,12 @@ find_lib() {  # prints the first folder holding $1
   for d in "${cands[@]}"; do
     [ -n "$d" ] && [ -e "$d/$1" ] && { echo "$d"; return 0; }
   done
-  # Last resort: the whole file system (bounded in time).
-  d=$(timeout 60 find / -xdev -name "$1*" -not -path '*/proc/*' 2>/dev/null | head -n1)
+  # Last resort: one search of the whole file system for all of them (bounded in time).
+  if [ ! -f "$tmp/found" ]; then
+    timeout 60 find / -xdev \( -name 'libcudart.so.13*' -o -name 'libcublas.so.13*' -o -name 'libcublasLt.so.13*' \
+      -o -name 'libcurand.so.10*' -o -name 'libnvrtc.so.13*' \) 2>/dev/null >"$tmp/found"
+  fi
+  d=$(grep -m1 "/$1" "$tmp/found")
   [ -n "$d" ] && { dirname "$d"; return 0; }
   return 1
 }
@@ -92,7 +97,7 @@ missing=()
 if [ $mode = gpu ]; then
   for l in "${libs[@]}"; do
     if d=$(find_lib "$l"); then
-      case ":${lib_dirs[*]-}:" in *"$d"*) ;; *) lib_dirs+=("$d") ;; esac
+      case ":$(IFS=:; echo "${lib_dirs[*]-}"):" in *":$d:"*) ;; *) lib_dirs+=("$d") ;; esac
     else missing+=("$l"); fi
   done
   if [ ${#lib_dirs[@]} -gt 0 ]; then
@@ -103,6 +108,7 @@ gpu_name="" driver="" cap="" mem=""
 if command -v nvidia-smi >/dev/null; then
   IFS=, read -r gpu_name driver cap mem < <(nvidia-smi --query-gpu=name,driver_version,compute_cap,memory.total \
     --format=csv,noheader 2>/dev/null | head -n1)
+  driver=${driver# } cap=${cap# } mem=${mem# }
 fi
 not_found=$(ldd "$bin" 2>/dev/null | awk '/not found/ {print $1}' | tr '\n' ' ')
 version=$("$bin" --version 2>>"$log")
@@ -123,8 +129,11 @@ fi
 [ -n "$version" ] || fail "the binary does not run: $(tail -n3 "$log")"
 if [ $mode = gpu ]; then
   # A device the binary cannot use stops here with its message (no driver, wrong architecture).
+  built=${GPU_CHECK_BUILT_CAP:-90}  # the CUDA_COMPUTE_CAP the binary was built with
+  hint=""
+  [ "${cap//[. ]/}" = "$built" ] || hint=" (the binary's kernels are for sm_$built, this GPU is sm_${cap// /}: rebuild with CUDA_COMPUTE_CAP=${cap//[. ]/} tools/build-cuda.sh)"
   "$bin" profile --model tiny --device cuda --repeat 1 --json >>"$log" 2>&1 \
-    || fail "trackvla cannot run on the GPU: $(grep -m1 -E 'error|Error' "$log")"
+    || fail "trackvla cannot run on the GPU: $(grep -m1 -E 'error|Error' "$log")$hint"
 fi
 
 # ---- the steps --------------------------------------------------------------------------------
