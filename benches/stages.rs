@@ -8,9 +8,8 @@ use std::time::Duration;
 
 use candle_core::{DType, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion};
-use trackvla::config::TrackVlaConfig;
 use trackvla::model::llama::KvCache;
-use trackvla::model::loader::{load_random, LoadOptions, Quantize};
+use trackvla::model::loader::{load_model, LoadOptions, Quantize};
 use trackvla::model::preprocess::{decode_image, ImageLimits};
 use trackvla::model::{Noise, TrackVla};
 
@@ -123,20 +122,10 @@ fn stage_benches(c: &mut Criterion, name: &str, m: &TrackVla, samples: usize) {
     g.finish();
 }
 
-/// The full model's widths with `layers` vision and LLM layers (head: full DiT-Base).
-pub fn wide_config(layers: usize) -> TrackVlaConfig {
-    let mut cfg = TrackVlaConfig::preset("trackvla-7b").expect("preset");
-    cfg.vision.num_layers = layers;
-    cfg.llm.num_hidden_layers = layers;
-    cfg
-}
-
+// Presets through `load_model`: seeded random weights as plain tensors, the
+// serving path (random *variables* would run the differentiable training ops).
 fn tiny(c: &mut Criterion) {
-    let m = load_random(
-        TrackVlaConfig::preset("tiny").expect("tiny"),
-        &LoadOptions::default(),
-    )
-    .expect("model");
+    let m = load_model("tiny", &LoadOptions::default()).expect("model");
     stage_benches(c, "tiny", &m, 30);
 }
 
@@ -148,9 +137,11 @@ fn wide(c: &mut Criterion) {
     ] {
         let opts = LoadOptions {
             dtype,
+            vision_layers: Some(1),
+            llm_layers: Some(1),
             ..Default::default()
         };
-        let mut m = load_random(wide_config(1), &opts).expect("wide model");
+        let mut m = load_model("trackvla-7b", &opts).expect("wide model");
         if let Some(q) = q {
             m.quantize_llm(q.ggml()).expect("quantize");
         }
