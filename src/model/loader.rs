@@ -29,6 +29,9 @@ pub const PRESET_TOKENIZER: &[u8] = include_bytes!("../../weights/vicuna-tokeniz
 #[derive(Debug, Clone)]
 pub struct LoadOptions {
     /// Compute dtype; stored tensors are converted at load (bf16 → this).
+    /// The default is f32 on any device: `--dtype auto` is resolved by the
+    /// commands ([`crate::device::DtypeArg::resolve`]), so library users and
+    /// tests get the dtype they name.
     pub dtype: DType,
     pub device: Device,
     /// Seed of a preset's random weights.
