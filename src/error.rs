@@ -85,8 +85,82 @@ pub enum Error {
     NoActionHead,
     #[error("simulator: {0}")]
     Sim(String),
+    #[error("no CUDA driver/device found: {0}")]
+    NoCuda(String),
+    /// The GPU had no memory left for this request (the server answers 503:
+    /// the next, or a smaller batch, may fit).
+    #[error("the GPU is out of memory: {0}")]
+    DeviceOutOfMemory(String),
     #[error("tensor computation failed: {0}")]
-    Candle(#[from] candle_core::Error),
+    Candle(#[source] candle_core::Error),
+}
+
+impl From<candle_core::Error> for Error {
+    /// A device allocation failure becomes [`Error::DeviceOutOfMemory`]; every
+    /// other candle error stays [`Error::Candle`]. CUDA errors reach candle as
+    /// boxed driver / cuBLAS errors, so they are told apart by the status names
+    /// those libraries print (`CUDA_ERROR_OUT_OF_MEMORY`,
+    /// `CUBLAS_STATUS_ALLOC_FAILED`), which a CPU error never contains.
+    fn from(e: candle_core::Error) -> Self {
+        let text = candle_message(&e);
+        if is_out_of_memory(&text) {
+            Error::DeviceOutOfMemory(text)
+        } else {
+            Error::Candle(e)
+        }
+    }
+}
+
+/// A candle error's message without the backtrace candle appends when
+/// `RUST_BACKTRACE` is set (for messages meant for a person).
+pub fn candle_message(e: &candle_core::Error) -> String {
+    match e {
+        candle_core::Error::WithBacktrace { inner, .. } => candle_message(inner),
+        e => e.to_string(),
+    }
+}
+
+/// Whether a candle error's text is a device out-of-memory report.
+fn is_out_of_memory(text: &str) -> bool {
+    [
+        "CUDA_ERROR_OUT_OF_MEMORY",
+        "CUBLAS_STATUS_ALLOC_FAILED",
+        "out of memory",
+    ]
+    .iter()
+    .any(|k| text.contains(k))
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_out_of_memory_is_told_apart_from_other_candle_errors() {
+        let oom = candle_core::Error::Msg(
+            "DriverError(CUDA_ERROR_OUT_OF_MEMORY, \"out of memory\")".into(),
+        );
+        assert!(matches!(Error::from(oom), Error::DeviceOutOfMemory(_)));
+        let cublas = candle_core::Error::Msg("cublas: CUBLAS_STATUS_ALLOC_FAILED".into());
+        assert!(matches!(Error::from(cublas), Error::DeviceOutOfMemory(_)));
+        let shape = candle_core::Error::Msg("shape mismatch in matmul".into());
+        assert!(matches!(Error::from(shape), Error::Candle(_)));
+    }
+
+    #[test]
+    fn device_out_of_memory_is_a_503_with_retry_after() {
+        let api = crate::server::ApiError::from(Error::DeviceOutOfMemory(
+            "CUDA_ERROR_OUT_OF_MEMORY".into(),
+        ));
+        assert_eq!(api.status, axum::http::StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(api.code, "device_out_of_memory");
+        assert_eq!(api.retry_after_s, Some(1));
+        // Through the engine's error type as well (how routes receive it).
+        let api = crate::server::ApiError::from(crate::engine::EngineError::Model(
+            Error::DeviceOutOfMemory("x".into()),
+        ));
+        assert_eq!(api.status, axum::http::StatusCode::SERVICE_UNAVAILABLE);
+    }
+}

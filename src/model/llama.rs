@@ -3,7 +3,7 @@
 //! embeddings, returns the final hidden states (after the last RMSNorm), and
 //! keeps an explicit per-request KV cache.
 
-use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
+use candle_core::quantized::{GgmlDType, QMatMul, QStorage, QTensor};
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Embedding, Linear};
 
@@ -55,7 +55,9 @@ impl Rotary {
     }
 }
 
-/// Keys and values of the positions seen so far, one entry per layer.
+/// Keys and values of the positions seen so far, one entry per layer, each
+/// `(B, KV, T, hd)` in f32 whatever the compute dtype (the attention scores
+/// and softmax run in f32; storing them so converts each position once).
 #[derive(Clone, Default)]
 pub struct KvCache {
     layers: Vec<Option<(Tensor, Tensor)>>,
@@ -99,7 +101,12 @@ impl Proj {
         let Proj::Dense(l) = self else {
             return Ok(None);
         };
-        let w = l.weight().to_dtype(DType::F32)?;
+        // Quantized on the host: candle's CUDA quantizer copies the f32 weight
+        // to the host and quantizes there anyway. Copying the stored
+        // (bf16/f16) weight instead halves that transfer and needs no f32
+        // copy in GPU memory; the blocks then go to the device in one upload.
+        let device = l.weight().device().clone();
+        let w = l.weight().to_device(&Device::Cpu)?.to_dtype(DType::F32)?;
         let in_dim = w.dim(1)?;
         let kind = if in_dim.is_multiple_of(kind.block_size()) {
             kind
@@ -109,6 +116,13 @@ impl Proj {
             return Ok(None);
         };
         let q = QTensor::quantize(&w, kind)?;
+        let q = match device {
+            Device::Cpu => q,
+            _ => QTensor::new(
+                QStorage::from_data(q.data()?, &device, kind)?,
+                q.shape().clone(),
+            )?,
+        };
         *self = Proj::Quant(QMatMul::from_qtensor(q)?);
         Ok(Some(kind))
     }
@@ -177,6 +191,11 @@ impl Attention {
         let mut k = rot.apply(&k, pos)?;
         let mut v = v.contiguous()?;
         if let Some(cache) = cache {
+            // The cache holds keys and values in the attention's f32, so a
+            // decode step converts only its own new position, not the whole
+            // cache again (the attention reads k and v in f32 either way).
+            k = k.to_dtype(DType::F32)?;
+            v = v.to_dtype(DType::F32)?;
             if let Some((ck, cv)) = cache.as_ref() {
                 k = Tensor::cat(&[ck, &k], 2)?;
                 v = Tensor::cat(&[cv, &v], 2)?;
@@ -626,16 +645,19 @@ impl Llama {
         let mut out = Vec::new();
         for _ in 0..max_new {
             let last = h.get(0)?.narrow(0, h.dim(1)? - 1, 1)?;
-            let next = self
-                .logits(&last)?
-                .squeeze(0)?
-                .argmax(D::Minus1)?
-                .to_scalar::<u32>()?;
+            // `()` u32 on the model's device; it feeds the next step's
+            // embedding lookup there, so the only host read per token is the
+            // id itself (for the EOS check and the answer).
+            let next_t = self.logits(&last)?.squeeze(0)?.argmax(D::Minus1)?;
+            let next = next_t.to_scalar::<u32>()?;
             out.push(next);
             if next == self.cfg.eos_token_id || out.len() == max_new {
                 break;
             }
-            let e = self.embed(&[next])?.unsqueeze(0)?;
+            let e = self
+                .embed_tokens
+                .forward(&next_t.reshape(1)?)?
+                .unsqueeze(0)?;
             h = self.forward_embeds(&e, &mut cache)?;
         }
         Ok(out)

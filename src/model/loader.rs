@@ -29,30 +29,37 @@ pub const PRESET_TOKENIZER: &[u8] = include_bytes!("../../weights/vicuna-tokeniz
 #[derive(Debug, Clone)]
 pub struct LoadOptions {
     /// Compute dtype; stored tensors are converted at load (bf16 → this).
+    /// The default is f32 on any device: `--dtype auto` is resolved by the
+    /// commands ([`crate::device::DtypeArg::resolve`]), so library users and
+    /// tests get the dtype they name.
     pub dtype: DType,
     pub device: Device,
     /// Seed of a preset's random weights.
     pub seed: u64,
     /// Quantize the LLM's linear layers after loading.
     pub quantize: Option<Quantize>,
+    /// Use only the first N vision blocks (profiling: per-layer cost at full
+    /// width without the memory of every layer); `None` = the config's.
+    pub vision_layers: Option<usize>,
+    /// Use only the first N LLM layers (as `vision_layers`).
+    pub llm_layers: Option<usize>,
 }
 
-/// Parses `cpu`, `cuda` or `cuda:N` (`--device`); CUDA needs the `cuda` cargo feature.
-pub fn parse_device(s: &str) -> Result<Device> {
-    match s {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => Ok(Device::new_cuda(0)?),
-        _ => match s
-            .strip_prefix("cuda:")
-            .and_then(|n| n.parse::<usize>().ok())
-        {
-            Some(n) => Ok(Device::new_cuda(n)?),
-            None => Err(Error::Invalid(format!(
-                "device `{s}`: use cpu, cuda or cuda:N"
-            ))),
-        },
+impl LoadOptions {
+    /// `cfg` with the layer counts of [`LoadOptions::vision_layers`] /
+    /// [`LoadOptions::llm_layers`] (each at most the config's own).
+    pub fn truncate(&self, mut cfg: TrackVlaConfig) -> TrackVlaConfig {
+        if let Some(n) = self.vision_layers {
+            cfg.vision.num_layers = n.min(cfg.vision.num_layers);
+        }
+        if let Some(n) = self.llm_layers {
+            cfg.llm.num_hidden_layers = n.min(cfg.llm.num_hidden_layers);
+        }
+        cfg
     }
 }
+
+pub use crate::device::parse_device;
 
 /// Quantized LLM weights (`--quantize`).
 #[derive(
@@ -82,6 +89,8 @@ impl Default for LoadOptions {
             device: Device::Cpu,
             seed: 0,
             quantize: None,
+            vision_layers: None,
+            llm_layers: None,
         }
     }
 }
@@ -275,13 +284,18 @@ fn llava_config(v: &Value, w: &Weights, origin: &str) -> Result<TrackVlaConfig> 
     Ok(cfg)
 }
 
-/// Loads a model from a folder or a preset name (then quantizes the LLM if asked).
+/// Loads a model for inference from a folder or a preset name (seeded random
+/// weights as plain tensors, [`Weights::random_frozen`]), then quantizes the
+/// LLM if asked.
 pub fn load_model(model: &str, opts: &LoadOptions) -> Result<TrackVla> {
     let path = Path::new(model);
     let mut m = if path.is_dir() {
         load_dir(path, opts)?
     } else if let Some(cfg) = TrackVlaConfig::preset(model) {
-        load_random(cfg, opts)?
+        let tok = tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER)
+            .map_err(|e| Error::Tokenizer(e.to_string()))?;
+        let weights = Weights::random_frozen(opts.seed, opts.dtype, &opts.device);
+        TrackVla::from_weights(opts.truncate(cfg), &weights, tok)?
     } else {
         return Err(Error::UnknownModel(model.to_string()));
     };
@@ -337,6 +351,7 @@ pub fn load_dir(dir: &Path, opts: &LoadOptions) -> Result<TrackVla> {
     } else {
         llava_config(&raw, &weights, &origin)?
     };
+    let config = opts.truncate(config);
     let bytes = weights.file_bytes();
     if bytes > 256 << 20 {
         let bar = indicatif::ProgressBar::new(weights.len() as u64);
