@@ -176,6 +176,11 @@ fn cli_track(frames: &[PathBuf], extra: &[&str]) -> TrackReply {
             "track",
             "--model",
             "weights/tiny",
+            // The in-process server's device and dtype, whatever the build.
+            "--device",
+            "cpu",
+            "--dtype",
+            "f32",
             "--instruction",
             INSTRUCTION,
         ])

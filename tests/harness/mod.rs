@@ -279,7 +279,8 @@ impl Child {
 pub async fn spawn_serve(args: &[&str], envs: &[(&str, &str)]) -> Child {
     use tokio::io::{AsyncBufReadExt, BufReader};
     let mut cmd = tokio::process::Command::new(env!("CARGO_BIN_EXE_trackvla"));
-    cmd.arg("serve")
+    // CPU and f32 whatever the build (a CUDA build would pick the GPU and bf16).
+    cmd.args(["serve", "--device", "cpu", "--dtype", "f32"])
         .args(args)
         .env("TRACKVLA_ADDR", "127.0.0.1:0")
         .env_remove("TRACKVLA_API_KEY")
