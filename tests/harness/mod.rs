@@ -285,9 +285,15 @@ impl Child {
 pub async fn spawn_serve(args: &[&str], envs: &[(&str, &str)]) -> Child {
     use tokio::io::{AsyncBufReadExt, BufReader};
     let mut cmd = tokio::process::Command::new(env!("CARGO_BIN_EXE_trackvla"));
-    // CPU and f32 whatever the build (a CUDA build would pick the GPU and bf16).
-    cmd.args(["serve", "--device", "cpu", "--dtype", "f32"])
-        .args(args)
+    // CPU and f32 whatever the build (a CUDA build would pick the GPU and
+    // bf16), unless the test names its own.
+    cmd.arg("serve");
+    for (flag, value) in [("--device", "cpu"), ("--dtype", "f32")] {
+        if !args.contains(&flag) {
+            cmd.args([flag, value]);
+        }
+    }
+    cmd.args(args)
         .env("TRACKVLA_ADDR", "127.0.0.1:0")
         .env_remove("TRACKVLA_API_KEY")
         .env("NO_COLOR", "1")
