@@ -95,10 +95,6 @@ impl Weights {
         Self::random_init(seed, dtype, device, false)
     }
 
-    /// Like [`Weights::random`]; with `fan_in`, linear weights are drawn
-    /// N(0, 1/fan_in) (unit-variance activations), the start training needs
-    /// at small widths: with 0.02 every attention logit of a 128-wide model
-    /// starts near zero and attention stays uniform for hundreds of steps.
     /// Seeded random weights for inference (`--model tiny|trackvla-7b`): the
     /// values of [`Weights::random`], as plain tensors. Variables would route
     /// every op through the differentiable training path and keep every
@@ -112,6 +108,10 @@ impl Weights {
         w
     }
 
+    /// Like [`Weights::random`]; with `fan_in`, linear weights are drawn
+    /// N(0, 1/fan_in) (unit-variance activations), the start training needs
+    /// at small widths: with 0.02 every attention logit of a 128-wide model
+    /// starts near zero and attention stays uniform for hundreds of steps.
     pub fn random_init(seed: u64, dtype: DType, device: &Device, fan_in: bool) -> Self {
         if !device.is_cpu() {
             // Seeds the device generator that draws GPU weights (see `load`).

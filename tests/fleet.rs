@@ -29,6 +29,7 @@ fn store_config(redis: &Redis) -> StoreConfig {
             candle_core::DType::F32,
             None,
             0,
+            "cpu",
         )
         .unwrap(),
         ttl: Duration::from_secs(300),

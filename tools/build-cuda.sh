@@ -56,9 +56,10 @@ if [ ! -f "$stamp" ]; then
     log "'$python -m venv' failed: install python3 with venv (Debian: apt-get install python3-venv), or set PYTHON"
     exit 1
   fi
-  "$cache/venv/bin/pip" install --quiet --disable-pip-version-check "${wheels[@]}"
+  "$cache/venv/bin/pip" install --quiet --disable-pip-version-check --no-cache-dir \
+    --retries 5 --timeout 60 "${wheels[@]}"
 fi
-cu=$(ls -d "$cache"/venv/lib/python3*/site-packages/nvidia/cu13 2>/dev/null | head -n1)
+cu=$(ls -d "$cache"/venv/lib/python3*/site-packages/nvidia/cu13 2>/dev/null | head -n1 || true)
 if [ -z "$cu" ] || [ ! -x "$cu/bin/nvcc" ]; then
   log "no nvcc under $cache/venv (…/site-packages/nvidia/cu13/bin); remove $cache and rerun"
   exit 1
@@ -70,11 +71,12 @@ if [ ! -f "$stamp" ]; then
   (cd "$cu" && mkdir -p targets && ln -sfn .. targets/x86_64-linux && ln -sfn lib lib64)
   (cd "$cu/lib" && for l in cudart cublas cublasLt nvrtc; do ln -sf "lib$l.so.13" "lib$l.so"; done \
     && ln -sf libcurand.so.10 libcurand.so)
-  # A stub driver: every cu* entry point of cuda.h as an empty function. It satisfies the link
-  # (and the loader when the binary runs without a GPU, e.g. `--device cpu` in CI); cudarc then
-  # finds no device. A GPU machine's real libcuda.so.1 takes its place there.
+  # A stub driver: every cu* entry point of cuda.h answers CUDA_ERROR_NO_DEVICE (100). It
+  # satisfies the link (and the loader when the binary runs without a GPU, e.g. in CI), and
+  # `--device auto` then finds no device and falls back to the CPU. A GPU machine's real
+  # libcuda.so.1 takes its place there.
   mkdir -p "$cu/lib/stubs"
-  grep -ohE '\bcu[A-Z][A-Za-z0-9_]*' "$cu/include/cuda.h" | sort -u | sed 's/.*/void &(void){}/' >"$cu/lib/stubs/stub.c"
+  grep -ohE '\bcu[A-Z][A-Za-z0-9_]*' "$cu/include/cuda.h" | sort -u | sed 's/.*/int &(void){return 100;}/' >"$cu/lib/stubs/stub.c"
   cc -shared -fPIC -Wl,-soname,libcuda.so.1 -o "$cu/lib/stubs/libcuda.so" "$cu/lib/stubs/stub.c"
   ln -sf libcuda.so "$cu/lib/stubs/libcuda.so.1"
   touch "$stamp"

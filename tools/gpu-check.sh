@@ -62,7 +62,10 @@ if [ -z "$bin" ]; then
   else fail "no binary: pass BIN, set TRACKVLA_BIN, or build with tools/build-cuda.sh [--xz]"; fi
 fi
 case $bin in
-  *.xz) xz -dc "$bin" >"$tmp/trackvla" || fail "cannot decompress $bin"; chmod +x "$tmp/trackvla"; bin=$tmp/trackvla ;;
+  # xz where present, else Python's lzma (a bare image may lack xz; python3 is needed anyway).
+  *.xz) { if command -v xz >/dev/null 2>&1; then xz -dc "$bin" >"$tmp/trackvla"
+          else python3 -c 'import lzma,shutil,sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' "$bin" "$tmp/trackvla"; fi; } \
+          || fail "cannot decompress $bin"; chmod +x "$tmp/trackvla"; bin=$tmp/trackvla ;;
 esac
 [ -x "$bin" ] || fail "$bin is not an executable"
 
@@ -170,6 +173,9 @@ if [ $mode = gpu ]; then
   run_step "profile 7B bf16" profile.json "${P[@]}" profile --model trackvla-7b --device cuda --dtype bf16 --repeat 10 --batch 1,8 --json
 else
   run_step "profile tiny f32" profile.json "${P[@]}" profile --model tiny --device cpu --dtype f32 --repeat 2 --batch 1,2 --json
+  # The defaults (--device auto --dtype auto) on the shipped checkpoint: with no GPU (the stub
+  # driver answers "no device") the binary must fall back to the CPU in f32.
+  run_step "profile weights/tiny auto" profile.json "${P[@]}" profile --model weights/tiny --repeat 1 --json
 fi
 
 # (4) emulated robots through a server.
@@ -187,7 +193,8 @@ RUST_LOG=warn "$bin" serve "${serve[@]}" --addr 127.0.0.1:$port --session-burst 
 server_pid=$!
 up=""
 for _ in $(seq 1 180); do
-  if curl -fsS "http://127.0.0.1:$port/healthz" >>"$log" 2>&1; then up=1; echo >>"$log"; break; fi
+  if python3 -c 'import sys, urllib.request; sys.stdout.write(urllib.request.urlopen(sys.argv[1], timeout=2).read().decode())' \
+       "http://127.0.0.1:$port/healthz" >>"$log" 2>&1; then up=1; echo >>"$log"; break; fi
   kill -0 "$server_pid" 2>/dev/null || break
   sleep 1
 done

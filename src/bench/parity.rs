@@ -174,7 +174,13 @@ pub fn run_parity(fixtures: &Path, device: &Device, dtype: DType) -> Result<Pari
                 }
                 let want_best = get("action.scores")?.argmax(0)?.to_scalar::<u32>()? as usize;
                 (
-                    ids(&dump["prompt.token_ids"])? == ids(get("prompt.token_ids")?)?,
+                    ids(dump.get("prompt.token_ids").ok_or_else(|| {
+                        fixture_err(
+                            &cases_path,
+                            format!("{name}: no prompt.token_ids in the dump"),
+                        )
+                    })?)?
+                        == ids(get("prompt.token_ids")?)?,
                     out.best_index == want_best,
                 )
             }

@@ -277,7 +277,8 @@ fn profile_batch(
         let mut cache = KvCache::default();
         let prefix = embeds[0].unsqueeze(0)?;
         m.llm().forward_embeds(&prefix, &mut cache)?;
-        let tok = m.llm().embed(&[29889])?.unsqueeze(0)?;
+        // Any id the vocabulary has: the end-of-sequence token's.
+        let tok = m.llm().embed(&[m.config.llm.eos_token_id])?.unsqueeze(0)?;
         timed(m, repeat, || {
             let mut c = cache.clone();
             let h = m.llm().forward_embeds(&tok, &mut c)?;

@@ -67,8 +67,15 @@ fn is_model_file(p: &Path) -> bool {
 
 /// The fingerprint of `model` (a folder or a preset name, as `--model`
 /// takes it) loaded in `dtype`, with `quantize` (its flag value) and `seed`
-/// (used by presets only): 16 hex digits.
-pub fn fingerprint(model: &str, dtype: DType, quantize: Option<&str>, seed: u64) -> Result<String> {
+/// (used by presets only, whose random weights also depend on the kind of
+/// device that drew them: `cpu` or `cuda`): 16 hex digits.
+pub fn fingerprint(
+    model: &str,
+    dtype: DType,
+    quantize: Option<&str>,
+    seed: u64,
+    device_kind: &str,
+) -> Result<String> {
     let mut h = Sha256::new();
     h.update(b"trackvla-fingerprint-1\0");
     h.update(env!("CARGO_PKG_VERSION").as_bytes());
@@ -96,6 +103,7 @@ pub fn fingerprint(model: &str, dtype: DType, quantize: Option<&str>, seed: u64)
         h.update(b"preset\0");
         h.update(model.as_bytes());
         h.update(seed.to_le_bytes());
+        h.update(device_kind.as_bytes());
     }
     let digest = h.finalize();
     Ok(digest[..8].iter().map(|b| format!("{b:02x}")).collect())
@@ -118,7 +126,9 @@ mod tests {
             write(d, "config.json", b"{\"x\": 1}");
             write(d, "model.safetensors", &big);
         }
-        let pa = |dir: &Path, dt| fingerprint(&dir.display().to_string(), dt, None, 0).expect("fp");
+        let pa = |dir: &Path, dt| {
+            fingerprint(&dir.display().to_string(), dt, None, 0, "cpu").expect("fp")
+        };
         assert_eq!(
             pa(a.path(), DType::F32),
             pa(b.path(), DType::F32),
@@ -128,7 +138,14 @@ mod tests {
         assert_ne!(pa(a.path(), DType::F32), pa(a.path(), DType::BF16), "dtype");
         assert_ne!(
             pa(a.path(), DType::F32),
-            fingerprint(&a.path().display().to_string(), DType::F32, Some("q8_0"), 0).expect("fp"),
+            fingerprint(
+                &a.path().display().to_string(),
+                DType::F32,
+                Some("q8_0"),
+                0,
+                "cpu"
+            )
+            .expect("fp"),
             "quantisation"
         );
         // A change in the header, in a sample, at the tail, or in the config.
@@ -155,8 +172,13 @@ mod tests {
 
     #[test]
     fn presets_differ_by_name_and_seed() {
-        let f = |m: &str, s| fingerprint(m, DType::F32, None, s).expect("fp");
+        let f = |m: &str, s| fingerprint(m, DType::F32, None, s, "cpu").expect("fp");
         assert_eq!(f("tiny", 0), f("tiny", 0));
+        assert_ne!(
+            f("tiny", 0),
+            fingerprint("tiny", DType::F32, None, 0, "cuda").expect("fp"),
+            "GPU-drawn preset weights differ"
+        );
         assert_ne!(f("tiny", 0), f("tiny", 1));
         assert_ne!(f("tiny", 0), f("trackvla-7b", 0));
     }

@@ -395,8 +395,18 @@ pub fn serve_main(args: ServeArgs) -> anyhow::Result<()> {
     let (model, name) = load(&args)?;
     if let Some(store) = &mut config.store {
         let quantize = args.quantize.map(|q| format!("{q:?}"));
-        store.namespace = crate::model::fingerprint(&name, model.dtype(), quantize.as_deref(), 0)
-            .context("fingerprinting the model for the session store")?;
+        store.namespace = crate::model::fingerprint(
+            &name,
+            model.dtype(),
+            quantize.as_deref(),
+            0,
+            if model.device().is_cpu() {
+                "cpu"
+            } else {
+                "cuda"
+            },
+        )
+        .context("fingerprinting the model for the session store")?;
         store.window = model.config.history_frames;
         tracing::info!(
             fingerprint = %store.namespace,
