@@ -301,14 +301,19 @@ pub(crate) struct LeaseGuard {
 
 impl LeaseGuard {
     pub(crate) fn new(state: &AppState, id: &str, step: &Step) -> Self {
-        let token = match step {
+        let mut g = Self::held(state, id, "");
+        g.token = match step {
             Step::Leased { token, .. } => Some(token.clone()),
             _ => None,
         };
+        g
+    }
+    /// A guard of the lease `token` of session `id`.
+    fn held(state: &AppState, id: &str, token: &str) -> Self {
         Self {
             state: state.clone(),
             id: id.to_string(),
-            token,
+            token: Some(token.to_string()),
         }
     }
     fn disarm(&mut self) {
@@ -371,8 +376,7 @@ pub(crate) async fn begin_frame(
         )
         .await;
         let version = match began {
-            Err(e @ StoreError::Unavailable(_)) if st.answered_here => {
-                let _ = e;
+            Err(StoreError::Unavailable(_)) if st.answered_here => {
                 return Ok(local_replay(st).unwrap_or(Step::Offline));
             }
             Err(e) => return Err(store_error(&e)),
@@ -416,14 +420,7 @@ pub(crate) async fn begin_frame(
             Ok(Begin::Ready { version }) => version,
         };
         // The lease is ours from here: a failure must free it.
-        let mut guard = LeaseGuard::new(
-            state,
-            id,
-            &Step::Leased {
-                token: token.clone(),
-                since,
-            },
-        );
+        let mut guard = LeaseGuard::held(state, id, &token);
         if st.unsynced {
             // Frames answered here while the store was down: store them
             // before this one, unless another replica moved the session on.
