@@ -134,6 +134,7 @@ fn wide(c: &mut Criterion) {
         ("wide1-f32", DType::F32, None),
         ("wide1-f16", DType::F16, None),
         ("wide1-q8_0", DType::F32, Some(Quantize::Q8_0)),
+        ("wide1-bf16", DType::BF16, None),
     ] {
         let opts = LoadOptions {
             dtype,
@@ -149,5 +150,36 @@ fn wide(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, tiny, wide);
+/// One linear layer at the 7B's shapes (rows × in → out): candle's f32
+/// matmul against the packed bf16 kernel of this CPU (if it has one).
+fn matmul(c: &mut Criterion) {
+    use candle_core::{Device, Module};
+    use trackvla::model::linear::Linear;
+    let mut g = c.benchmark_group("matmul");
+    g.sample_size(10).warm_up_time(Duration::from_secs(1));
+    for (rows, din, dout) in [
+        (276, 4096, 4096),
+        (276, 4096, 11008),
+        (276, 11008, 4096),
+        (257, 1408, 4224),
+        (257, 1408, 6144),
+        (1, 4096, 11008),
+        (1, 4096, 32000),
+    ] {
+        let w = Tensor::randn(0f32, 0.02, (dout, din), &Device::Cpu).expect("w");
+        let x = Tensor::randn(0f32, 1.0, (rows, din), &Device::Cpu).expect("x");
+        let dense = Linear::dense(w.clone(), None);
+        g.bench_function(format!("f32 {rows}x{din}->{dout}"), |b| {
+            b.iter(|| dense.forward(&x).expect("forward"))
+        });
+        if let Some(k) = trackvla::model::packed::detect() {
+            let packed = Linear::packed(&w, None, k).expect("pack");
+            g.bench_function(format!("bf16 {} {rows}x{din}->{dout}", k.name()), |b| {
+                b.iter(|| packed.forward(&x).expect("forward"))
+            });
+        }
+    }
+}
+
+criterion_group!(benches, tiny, wide, matmul);
 criterion_main!(benches);

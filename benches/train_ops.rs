@@ -121,6 +121,7 @@ fn train_ops(c: &mut Criterion) {
         })
     });
     g.bench_function("head linear+bias fwd+bwd rows", |bn| {
+        let lin = trackvla::model::linear::Linear::Dense(lin.clone());
         bn.iter(|| fwd_bwd(ops::linear(&lin, xa).expect("linear"), &upl))
     });
     let (lw, lb) = (var(&[hd2]), var(&[hd2]));

@@ -14,7 +14,8 @@ use crate::error::{Error, Result};
 /// Stored tensors of any float dtype are converted once at load.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum DtypeArg {
-    /// bf16 on CUDA, f32 on the CPU ([`default_compute_dtype`]).
+    /// bf16 on CUDA and on a CPU with a packed bf16 kernel for full-width
+    /// models, else f32 ([`default_compute_dtype`]).
     #[default]
     Auto,
     F32,
@@ -23,10 +24,11 @@ pub enum DtypeArg {
 }
 
 impl DtypeArg {
-    /// The compute dtype on `device`.
-    pub fn resolve(self, device: &Device) -> DType {
+    /// The compute dtype on `device` for a model whose LLM is `llm_width`
+    /// wide (`None`: unknown, taken as small).
+    pub fn resolve(self, device: &Device, llm_width: Option<usize>) -> DType {
         match self {
-            DtypeArg::Auto => default_compute_dtype(device),
+            DtypeArg::Auto => default_compute_dtype(device, llm_width),
             DtypeArg::F32 => DType::F32,
             DtypeArg::F16 => DType::F16,
             DtypeArg::Bf16 => DType::BF16,
@@ -41,17 +43,27 @@ impl DtypeArg {
 ///   of ≈ 31 GB, so it fits a 24 GB RTX 4090), tensor-core matmuls, and the
 ///   range of f32, so no overflow where f16 could (activations of a 7B LLM
 ///   reach past f16's 65 504 in some layers of some checkpoints).
-/// - **CPU: f32.** candle's CPU matmul has no native bf16/f16 kernel (it
-///   converts), so half precision is slower there (docs/PERFORMANCE.md:
-///   wide1 f16 ≈ 1.6× the f32 step), except for the memory-bound one-token
-///   VQA decode. A CPU with AMX-BF16 and a bf16 kernel could make this bf16.
-pub fn default_compute_dtype(device: &Device) -> DType {
-    if device.is_cuda() {
+/// - **CPU with a packed bf16 kernel** ([`crate::model::packed::kernel`]:
+///   AVX-512 BF16), **LLM width ≥ [`PACKED_AUTO_MIN_WIDTH`]: bf16** — bf16
+///   linear weights over f32 activations, 2–4× faster per layer than f32
+///   and half the memory (docs/PERFORMANCE.md "CPU").
+/// - **Otherwise on the CPU: f32.** candle's CPU matmul has no bf16 kernel
+///   (it widens), so candle's bf16 saves memory but no time; and the small
+///   models (tests, the shipped tiny default) keep f32's exactness, where
+///   the kernel gains 20 %, not 3×.
+pub fn default_compute_dtype(device: &Device, llm_width: Option<usize>) -> DType {
+    let packed_cpu = crate::model::packed::kernel().is_some()
+        && llm_width.is_some_and(|w| w >= PACKED_AUTO_MIN_WIDTH);
+    if device.is_cuda() || packed_cpu {
         DType::BF16
     } else {
         DType::F32
     }
 }
+
+/// The LLM width from which `--dtype auto` picks bf16 on a CPU with the
+/// packed kernel (the 7B's is 4096; the shipped tiny default's is far below).
+pub const PACKED_AUTO_MIN_WIDTH: usize = 1024;
 
 /// Parses `--device`: `auto`, `cpu`, `cuda` (= `cuda:0`) or `cuda:N`.
 ///
@@ -130,11 +142,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn auto_dtype_is_f32_on_cpu_and_explicit_choices_are_kept() {
-        assert_eq!(DtypeArg::Auto.resolve(&Device::Cpu), DType::F32);
-        assert_eq!(DtypeArg::Bf16.resolve(&Device::Cpu), DType::BF16);
-        assert_eq!(DtypeArg::F16.resolve(&Device::Cpu), DType::F16);
-        assert_eq!(DtypeArg::F32.resolve(&Device::Cpu), DType::F32);
+    fn auto_dtype_on_cpu_follows_the_kernel_and_width_and_explicit_choices_are_kept() {
+        let cpu = Device::Cpu;
+        assert_eq!(DtypeArg::Auto.resolve(&cpu, None), DType::F32);
+        assert_eq!(DtypeArg::Auto.resolve(&cpu, Some(128)), DType::F32);
+        let wide = if crate::model::packed::kernel().is_some() {
+            DType::BF16
+        } else {
+            DType::F32
+        };
+        assert_eq!(DtypeArg::Auto.resolve(&cpu, Some(4096)), wide);
+        for w in [None, Some(4096)] {
+            assert_eq!(DtypeArg::Bf16.resolve(&cpu, w), DType::BF16);
+            assert_eq!(DtypeArg::F16.resolve(&cpu, w), DType::F16);
+            assert_eq!(DtypeArg::F32.resolve(&cpu, w), DType::F32);
+        }
     }
 
     #[test]

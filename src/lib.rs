@@ -38,6 +38,25 @@ pub mod weights;
 
 pub use error::{Error, Result};
 
+/// Sets the CPU threads of the model's compute (`--threads`): candle's
+/// kernels, the gemm crate and the packed bf16 kernel all run on rayon's
+/// global pool, and candle sizes its work by `RAYON_NUM_THREADS`, so both
+/// are set. Call once at start-up, before any other thread exists; `None`
+/// keeps the defaults (one thread per core).
+pub fn set_compute_threads(threads: Option<usize>) -> error::Result<()> {
+    let Some(n) = threads else {
+        return Ok(());
+    };
+    if n == 0 {
+        return Err(error::Error::Invalid("--threads must be at least 1".into()));
+    }
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+        .map_err(|e| error::Error::Invalid(format!("--threads {n}: {e}")))
+}
+
 /// Keeps large tensor buffers on glibc's heap instead of fresh mmaps: every
 /// candle op allocates its output, and with the default dynamic threshold
 /// each multi-megabyte buffer is mmapped, page-faulted and unmapped again

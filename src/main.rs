@@ -22,6 +22,10 @@ use trackvla::protocol::{TimingMs, TrackReply, VqaReply};
     about = "TrackVLA vision-language-action model: track, answer, serve"
 )]
 struct Cli {
+    /// CPU threads of the model's compute (matmuls, attention, the packed
+    /// kernel); default: `RAYON_NUM_THREADS` if set, else one per core.
+    #[arg(long, global = true, env = "RAYON_NUM_THREADS")]
+    threads: Option<usize>,
     #[command(subcommand)]
     cmd: Cmd,
 }
@@ -49,8 +53,9 @@ struct ModelArgs {
     /// Checkpoint folder, or a preset name (`tiny`, `trackvla-7b`) for random weights.
     #[arg(long, default_value = "weights/tiny")]
     model: String,
-    /// Compute dtype; auto: bf16 on CUDA, f32 on the CPU (stored bf16/f16/f32
-    /// weights are converted at load).
+    /// Compute dtype; auto: bf16 on CUDA and, for full-width models, on a CPU
+    /// with AVX-512 BF16; else f32 (stored bf16/f16/f32 weights are converted
+    /// at load).
     #[arg(long, value_enum, default_value = "auto")]
     dtype: DtypeArg,
     /// Quantize the LLM's linear layers at load (q8_0 | q4k).
@@ -144,7 +149,9 @@ enum Cmd {
 fn load(args: &ModelArgs) -> anyhow::Result<TrackVla> {
     let device = trackvla::device::parse_device(&args.device)?;
     let opts = LoadOptions {
-        dtype: args.dtype.resolve(&device),
+        dtype: args
+            .dtype
+            .resolve(&device, trackvla::model::loader::llm_width(&args.model)),
         quantize: args.quantize,
         device,
         ..Default::default()
@@ -295,7 +302,12 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    if let Err(e) = trackvla::set_compute_threads(cli.threads) {
+        eprintln!("error: {e:#}");
+        return ExitCode::FAILURE;
+    }
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");

@@ -16,6 +16,8 @@ use rand::SeedableRng;
 use rand_distr::Distribution;
 
 use crate::error::{Error, Result};
+use crate::model::linear::Linear;
+use crate::model::packed::Kernel;
 
 /// How a variable is initialised when the weights are random (presets, training).
 #[derive(Debug, Clone, Copy)]
@@ -55,8 +57,10 @@ enum Backend {
         /// Linear weights drawn N(0, 1/fan_in) instead of N(0, 0.02²).
         fan_in: bool,
         /// Inference only: tensors are handed out detached (no autograd graph,
-        /// the inference kernels) and [`Weights::var_map`] is `None`.
+        /// the inference kernels) and [`Weights::var_map`] is `None`; on the
+        /// CPU each is drawn by [`seeded_normal`] and not kept.
         frozen: bool,
+        seed: u64,
     },
     /// Shapes only: every tensor is a broadcast zero (no memory), and its
     /// element count is recorded, to count a configuration's parameters.
@@ -72,6 +76,8 @@ pub struct Weights {
     device: Device,
     used: Mutex<HashSet<String>>,
     progress: Option<indicatif::ProgressBar>,
+    /// Linear layers are packed in bf16 for this CPU kernel as they load.
+    pack: Option<Kernel>,
 }
 
 impl Weights {
@@ -86,6 +92,7 @@ impl Weights {
             device: device.clone(),
             used: Mutex::new(HashSet::new()),
             progress: None,
+            pack: None,
         }
     }
 
@@ -95,11 +102,14 @@ impl Weights {
         Self::random_init(seed, dtype, device, false)
     }
 
-    /// Seeded random weights for inference (`--model tiny|trackvla-7b`): the
-    /// values of [`Weights::random`], as plain tensors. Variables would route
-    /// every op through the differentiable training path and keep every
-    /// intermediate of a forward alive in its graph (GPU memory of a 7B
-    /// prefill), which a served or profiled model never needs.
+    /// Seeded random weights for inference (`--model tiny|trackvla-7b`), as
+    /// plain tensors. Variables would route every op through the
+    /// differentiable training path and keep every intermediate of a forward
+    /// alive in its graph (GPU memory of a 7B prefill), which a served or
+    /// profiled model never needs. On the CPU each tensor is drawn from its
+    /// own generators (the seed and its name, [`seeded_normal`]) in parallel,
+    /// the same values whatever the thread count and load order, and only
+    /// the model holds it: the 7B preset is made in its own size, in seconds.
     pub fn random_frozen(seed: u64, dtype: DType, device: &Device) -> Self {
         let mut w = Self::random_init(seed, dtype, device, false);
         if let Backend::Vars { frozen, .. } = &mut w.backend {
@@ -125,12 +135,22 @@ impl Weights {
                 rng: Box::new(Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(seed))),
                 fan_in,
                 frozen: false,
+                seed,
             },
             dtype,
             device: device.clone(),
             used: Mutex::new(HashSet::new()),
             progress: None,
+            pack: None,
         }
+    }
+
+    /// Linear layers of these weights are packed in bf16 for `kernel` as the
+    /// model loads them ([`crate::model::linear::Linear::packed`]); the other
+    /// tensors stay in the weights' dtype. Ignored off the CPU.
+    pub fn with_packing(mut self, kernel: Option<Kernel>) -> Self {
+        self.pack = kernel.filter(|_| self.device.is_cpu());
+        self
     }
 
     /// Weights that allocate nothing, for counting parameters of a config.
@@ -143,6 +163,7 @@ impl Weights {
             device: Device::Cpu,
             used: Mutex::new(HashSet::new()),
             progress: None,
+            pack: None,
         }
     }
 
@@ -366,8 +387,22 @@ impl Weights {
                     .broadcast_as(shape.clone())?)
             }
             Backend::Vars {
-                map, rng, frozen, ..
+                map,
+                rng,
+                frozen,
+                seed,
+                ..
             } => {
+                if *frozen && self.device.is_cpu() {
+                    let n = shape.elem_count();
+                    let values = match init {
+                        Init::Ones => vec![1.0; n],
+                        Init::Zeros => vec![0.0; n],
+                        Init::Normal(std) => seeded_normal(*seed, name, n, std as f32)?,
+                    };
+                    return Ok(Tensor::from_vec(values, shape.clone(), &self.device)?
+                        .to_dtype(self.dtype)?);
+                }
                 let hand_out = |t: Tensor| if *frozen { t.detach() } else { t };
                 let data = map.data();
                 let mut data = data
@@ -427,6 +462,28 @@ impl Weights {
     }
 }
 
+/// `n` values N(0, std²) for the tensor `name` of a preset seeded `seed`:
+/// chunks of 64 Ki values, chunk `i` from ChaCha8 stream `i` of a key mixed
+/// from the seed and the name (FNV-1a), drawn in parallel.
+pub fn seeded_normal(seed: u64, name: &str, n: usize, std: f32) -> Result<Vec<f32>> {
+    use rand_chacha::rand_core::SeedableRng as _;
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 16;
+    let normal = rand_distr::Normal::new(0.0f32, std).map_err(|e| Error::Invalid(e.to_string()))?;
+    let key = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    }) ^ seed.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    let mut v = vec![0f32; n];
+    v.par_chunks_mut(CHUNK).enumerate().for_each(|(i, c)| {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(key);
+        rng.set_stream(i as u64);
+        for x in c.iter_mut() {
+            *x = normal.sample(&mut rng);
+        }
+    });
+    Ok(v)
+}
+
 /// A view of [`Weights`] under a name prefix, as the model's modules see them.
 #[derive(Clone)]
 pub struct Vb<'a> {
@@ -469,7 +526,7 @@ impl<'a> Vb<'a> {
     }
 
     /// `Linear(in → out)` with weight `(out, in)` and an optional bias `(out)`.
-    pub fn linear(&self, in_dim: usize, out_dim: usize, bias: bool) -> Result<candle_nn::Linear> {
+    pub fn linear(&self, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
         let std = match &self.weights.backend {
             Backend::Vars { fan_in: true, .. } => 1.0 / (in_dim.max(1) as f64).sqrt(),
             _ => 0.02,
@@ -480,7 +537,15 @@ impl<'a> Vb<'a> {
         } else {
             None
         };
-        Ok(candle_nn::Linear::new(w, b))
+        self.make_linear(w, b)
+    }
+
+    /// A linear layer over given tensors, packed when the weights pack.
+    pub fn make_linear(&self, w: Tensor, b: Option<Tensor>) -> Result<Linear> {
+        match self.weights.pack {
+            Some(kernel) if w.device().is_cpu() => Linear::packed(&w, b.as_ref(), kernel),
+            _ => Ok(Linear::dense(w, b)),
+        }
     }
 }
 

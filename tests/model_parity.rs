@@ -17,8 +17,11 @@ const F32_TOL: f32 = 1e-4;
 
 fn load(dir: &str, dtype: DType) -> TrackVla {
     let p = fixtures().join(dir);
+    // bf16 here is candle's (every tensor bf16); the packed CPU kernel's
+    // bf16 has its tests in tests/cpu_bf16.rs.
     let opts = LoadOptions {
         dtype,
+        cpu_kernel: None,
         ..Default::default()
     };
     load_model(p.to_str().unwrap(), &opts).unwrap_or_else(|e| panic!("loading {dir}: {e}"))

@@ -29,7 +29,7 @@ pub struct ParityArgs {
     /// auto, cpu, cuda or cuda:N.
     #[arg(long, default_value = "auto")]
     pub device: String,
-    /// Compute dtype (auto: bf16 on CUDA, f32 on the CPU).
+    /// Compute dtype (auto: bf16 on CUDA, f32 on the CPU: the fixtures are small).
     #[arg(long, value_enum, default_value = "auto")]
     pub dtype: DtypeArg,
     /// Print the report as one JSON line (else one line per case).
@@ -238,7 +238,8 @@ pub fn run_parity(fixtures: &Path, device: &Device, dtype: DType) -> Result<Pari
 /// `trackvla parity`: prints the report; an error when a case fails.
 pub fn parity_main(args: ParityArgs) -> anyhow::Result<()> {
     let device = crate::device::parse_device(&args.device)?;
-    let dtype = args.dtype.resolve(&device);
+    // The fixtures are small models: `auto` is f32 on any CPU.
+    let dtype = args.dtype.resolve(&device, None);
     let r = run_parity(&args.fixtures, &device, dtype)?;
     if args.json {
         println!("{}", serde_json::to_string(&r)?);

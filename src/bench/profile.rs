@@ -36,7 +36,8 @@ pub struct ProfileArgs {
     /// Use only the first N LLM layers.
     #[arg(long)]
     pub llm_layers: Option<usize>,
-    /// Compute dtype (auto: bf16 on CUDA, f32 on the CPU).
+    /// Compute dtype (auto: bf16 on CUDA and, for full-width models, on a CPU
+    /// with AVX-512 BF16; else f32).
     #[arg(long, value_enum, default_value = "auto")]
     pub dtype: DtypeArg,
     /// Quantize the LLM's linear layers at load (q8_0 | q4k).
@@ -99,6 +100,10 @@ pub struct ProfileReport {
     pub gpu_used_mib: Option<f64>,
     /// `RAYON_NUM_THREADS` when set (CPU runs).
     pub threads: Option<usize>,
+    /// The packed CPU kernel of the linear layers (bf16 on a CPU that has
+    /// one, [`crate::model::packed`]); `None` when candle runs them.
+    #[serde(default)]
+    pub cpu_kernel: Option<String>,
 }
 
 /// A 640×480 camera-like JPEG (q80), the size a robot sends.
@@ -183,12 +188,15 @@ pub fn profile(args: &ProfileArgs) -> Result<Vec<ProfileReport>> {
     }
     let device = crate::device::parse_device(&args.device)?;
     let opts = LoadOptions {
-        dtype: args.dtype.resolve(&device),
+        dtype: args
+            .dtype
+            .resolve(&device, crate::model::loader::llm_width(&args.model)),
         device,
         seed: args.seed,
         quantize: args.quantize,
         vision_layers: args.vision_layers,
         llm_layers: args.llm_layers,
+        ..Default::default()
     };
     let t = Instant::now();
     let mut m = load_model(&args.model, &opts)?;
@@ -197,7 +205,7 @@ pub fn profile(args: &ProfileArgs) -> Result<Vec<ProfileReport>> {
     m.set_synced_timing(true);
     args.batches
         .iter()
-        .map(|&batch| profile_batch(&m, args, batch, load_s))
+        .map(|&batch| profile_batch(&m, args, &opts, batch, load_s))
         .collect()
 }
 
@@ -205,6 +213,7 @@ pub fn profile(args: &ProfileArgs) -> Result<Vec<ProfileReport>> {
 fn profile_batch(
     m: &TrackVla,
     args: &ProfileArgs,
+    opts: &LoadOptions,
     batch: usize,
     load_s: f64,
 ) -> Result<ProfileReport> {
@@ -288,7 +297,7 @@ fn profile_batch(
     Ok(ProfileReport {
         model: args.model.clone(),
         device: crate::engine::device_name(m.device()),
-        dtype: m.dtype().as_str().to_string(),
+        dtype: opts.dtype.as_str().to_string(),
         quantize: args.quantize,
         vision_layers: m.config.vision.num_layers,
         llm_layers: m.config.llm.num_hidden_layers,
@@ -308,6 +317,7 @@ fn profile_batch(
         threads: std::env::var("RAYON_NUM_THREADS")
             .ok()
             .and_then(|v| v.parse().ok()),
+        cpu_kernel: opts.weights_dtype().1.map(|k| k.name().to_string()),
     })
 }
 
@@ -325,10 +335,13 @@ fn print_report(r: &ProfileReport, json: bool) -> anyhow::Result<()> {
         return Ok(());
     }
     println!(
-        "{} on {} ({}{}), {} vision + {} LLM layers, batch {}, {} prompt tokens, median of {}:",
+        "{} on {} ({}{}{}), {} vision + {} LLM layers, batch {}, {} prompt tokens, median of {}:",
         r.model,
         r.device,
         r.dtype,
+        r.cpu_kernel
+            .as_ref()
+            .map_or(String::new(), |k| format!(" packed for {k}")),
         r.quantize.map_or(String::new(), |q| format!(", LLM {q:?}")),
         r.vision_layers,
         r.llm_layers,

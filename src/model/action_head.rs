@@ -3,8 +3,8 @@
 //! [cond, timestep, M noised anchors] that predicts a clean trajectory and a
 //! score per anchor. Names under `model.action_head.`.
 
+use super::linear::Linear;
 use candle_core::{DType, Device, Tensor, D};
-use candle_nn::Linear;
 
 use crate::model::ops::{self, LayerNorm};
 

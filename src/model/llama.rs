@@ -5,7 +5,9 @@
 
 use candle_core::quantized::{GgmlDType, QMatMul, QStorage, QTensor};
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Embedding, Linear};
+use candle_nn::Embedding;
+
+use super::linear::Linear;
 
 use crate::model::fused;
 use crate::model::ops::{self, RmsNorm};
@@ -105,8 +107,8 @@ impl Proj {
         // to the host and quantizes there anyway. Copying the stored
         // (bf16/f16) weight instead halves that transfer and needs no f32
         // copy in GPU memory; the blocks then go to the device in one upload.
-        let device = l.weight().device().clone();
-        let w = l.weight().to_device(&Device::Cpu)?.to_dtype(DType::F32)?;
+        let device = l.device();
+        let w = l.weight_f32()?;
         let in_dim = w.dim(1)?;
         let kind = if in_dim.is_multiple_of(kind.block_size()) {
             kind
@@ -362,7 +364,7 @@ impl Llama {
             embed_tokens: Embedding::new(emb, cfg.hidden_size),
             layers,
             norm: rms_norm(m.pp("norm"), cfg)?,
-            lm_head: Proj::Dense(Linear::new(lm_w, None)),
+            lm_head: Proj::Dense(vb.make_linear(lm_w, None)?),
             rotary: Rotary::new(cfg, vb.dtype(), vb.device())?,
             cfg: cfg.clone(),
             span: tracing::span!(tracing::Level::TRACE, "llm"),

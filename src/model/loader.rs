@@ -19,6 +19,7 @@ use crate::config::{
     LlmConfig, PoolingConfig, ProjectorConfig, ProjectorType, TrackVlaConfig, VisionConfig,
 };
 use crate::error::{Error, Result};
+use crate::model::packed::Kernel;
 use crate::model::{tokenizer, TrackVla};
 use crate::weights::Weights;
 
@@ -43,6 +44,11 @@ pub struct LoadOptions {
     pub vision_layers: Option<usize>,
     /// Use only the first N LLM layers (as `vision_layers`).
     pub llm_layers: Option<usize>,
+    /// The CPU's packed bf16 kernel that `dtype: BF16` on the CPU uses
+    /// ([`crate::model::packed`]); `None` runs bf16 through candle. The
+    /// default is [`crate::model::packed::kernel`] (this CPU's, unless
+    /// `TRACKVLA_CPU_KERNELS=candle`).
+    pub cpu_kernel: Option<Kernel>,
 }
 
 impl LoadOptions {
@@ -56,6 +62,22 @@ impl LoadOptions {
             cfg.llm.num_hidden_layers = n.min(cfg.llm.num_hidden_layers);
         }
         cfg
+    }
+
+    /// The dtype the weights load in and the kernel their linear layers are
+    /// packed for: bf16 on a CPU with the kernel is bf16 linear weights over
+    /// f32 activations (f32 everything else); otherwise `dtype` throughout.
+    pub fn weights_dtype(&self) -> (DType, Option<Kernel>) {
+        match self.cpu_kernel {
+            Some(k) if self.dtype == DType::BF16 && self.device.is_cpu() => (DType::F32, Some(k)),
+            _ => (self.dtype, None),
+        }
+    }
+
+    /// Empty file-backed weights for these options.
+    fn file_weights(&self) -> Weights {
+        let (dtype, pack) = self.weights_dtype();
+        Weights::files(dtype, &self.device).with_packing(pack)
     }
 }
 
@@ -91,6 +113,7 @@ impl Default for LoadOptions {
             quantize: None,
             vision_layers: None,
             llm_layers: None,
+            cpu_kernel: crate::model::packed::kernel(),
         }
     }
 }
@@ -284,6 +307,21 @@ fn llava_config(v: &Value, w: &Weights, origin: &str) -> Result<TrackVlaConfig> 
     Ok(cfg)
 }
 
+/// The LLM width of a preset or a checkpoint folder's config.json (SPEC §2
+/// `llm.hidden_size`, or LLaVA's top-level `hidden_size`), without loading
+/// anything else; `None` when it cannot be read (the load then says why).
+pub fn llm_width(model: &str) -> Option<usize> {
+    if let Some(cfg) = TrackVlaConfig::preset(model) {
+        return Some(cfg.llm.hidden_size);
+    }
+    let raw = read_json(&Path::new(model).join("config.json")).ok()?;
+    raw.get("llm")
+        .and_then(|l| l.get("hidden_size"))
+        .or_else(|| raw.get("hidden_size"))
+        .and_then(|v| v.as_u64())
+        .map(|w| w as usize)
+}
+
 /// Loads a model for inference from a folder or a preset name (seeded random
 /// weights as plain tensors, [`Weights::random_frozen`]), then quantizes the
 /// LLM if asked.
@@ -294,11 +332,18 @@ pub fn load_model(model: &str, opts: &LoadOptions) -> Result<TrackVla> {
     } else if let Some(cfg) = TrackVlaConfig::preset(model) {
         let tok = tokenizers::Tokenizer::from_bytes(PRESET_TOKENIZER)
             .map_err(|e| Error::Tokenizer(e.to_string()))?;
-        let weights = Weights::random_frozen(opts.seed, opts.dtype, &opts.device);
+        let (dtype, pack) = opts.weights_dtype();
+        let weights = Weights::random_frozen(opts.seed, dtype, &opts.device).with_packing(pack);
         TrackVla::from_weights(opts.truncate(cfg), &weights, tok)?
     } else {
         return Err(Error::UnknownModel(model.to_string()));
     };
+    if let (_, Some(kernel)) = opts.weights_dtype() {
+        tracing::info!(
+            kernel = kernel.name(),
+            "linear layers packed in bf16 (f32 activations and accumulation)"
+        );
+    }
     if let Some(q) = opts.quantize {
         let n = m.quantize_llm(q.ggml())?;
         tracing::info!(kind = ?q, layers = n, "quantized LLM linear layers");
@@ -339,7 +384,7 @@ pub fn load_dir(dir: &Path, opts: &LoadOptions) -> Result<TrackVla> {
     let cfg_path = dir.join("config.json");
     let raw = read_json(&cfg_path)?;
     let origin = cfg_path.display().to_string();
-    let mut weights = Weights::files(opts.dtype, &opts.device);
+    let mut weights = opts.file_weights();
     add_weight_files(dir, &mut weights)?;
     let pth = add_vision_pth(dir, &raw, &mut weights)?;
     let config = if raw.get("vision").is_some() {
@@ -375,7 +420,7 @@ pub fn load_dir(dir: &Path, opts: &LoadOptions) -> Result<TrackVla> {
         Some(p) => Some(crate::model::llama::Llama::from_gguf(
             p,
             &config.llm,
-            opts.dtype,
+            opts.weights_dtype().0,
             &opts.device,
         )?),
         None => None,

@@ -74,8 +74,12 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 /// candle's backward finds the weight and bias gradients by one gemm each:
 /// its gradient of a broadcast operand is a strided single-thread reduction
 /// over the broadcast dimensions (a quarter of the action head's training
-/// step). Inference runs candle's `Linear`.
-pub fn linear(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
+/// step). Inference runs the layer's own forward (candle's, or the packed
+/// bf16 kernel's).
+pub fn linear(l: &super::linear::Linear, x: &Tensor) -> Result<Tensor> {
+    let Some(l) = l.as_dense() else {
+        return Ok(l.forward(x)?);
+    };
     let w = l.weight();
     let b = l.bias();
     if !tracked(&[x, w]) && !b.is_some_and(|b| b.track_op()) {
@@ -237,7 +241,11 @@ mod tests {
         let b = randn(&[3], 3);
         for bias in [Some(b.as_tensor().clone()), None] {
             let l = candle_nn::Linear::new(w.as_tensor().clone(), bias.clone());
-            let ours = linear(&l, x.as_tensor()).unwrap();
+            let ours = linear(
+                &super::super::linear::Linear::Dense(l.clone()),
+                x.as_tensor(),
+            )
+            .unwrap();
             assert_eq!(ours.dims(), &[4, 6, 3]);
             let theirs = l.forward(x.as_tensor()).unwrap();
             let vars: Vec<&Var> = if bias.is_some() {
@@ -251,7 +259,10 @@ mod tests {
         let l = candle_nn::Linear::new(w.as_tensor().detach(), Some(b.as_tensor().detach()));
         let xd = x.as_tensor().detach();
         assert_eq!(
-            max_diff(&linear(&l, &xd).unwrap(), &l.forward(&xd).unwrap()),
+            max_diff(
+                &linear(&super::super::linear::Linear::Dense(l.clone()), &xd).unwrap(),
+                &l.forward(&xd).unwrap()
+            ),
             0.0
         );
     }

@@ -1,8 +1,8 @@
 //! Cross-modality projector (paper §3, LLaVA `mlp2x_gelu`): Linear(C→D) →
 //! GELU (erf) → Linear(D→D). Names `model.mm_projector.{0,2}`.
 
+use super::linear::Linear;
 use candle_core::{Module, Tensor};
-use candle_nn::Linear;
 
 use crate::error::Result;
 use crate::weights::Vb;
@@ -22,7 +22,7 @@ impl Projector {
 
     /// `(…, C)` → `(…, D)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = x.to_dtype(self.fc0.weight().dtype())?;
+        let x = x.to_dtype(self.fc0.dtype())?;
         Ok(self.fc2.forward(&self.fc0.forward(&x)?.gelu_erf()?)?)
     }
 }

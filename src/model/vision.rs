@@ -4,8 +4,8 @@
 //! Tensor names are LAVIS' (`cls_token`, `pos_embed`, `patch_embed.proj`,
 //! `blocks.N.{norm1,attn.qkv,attn.q_bias,attn.v_bias,attn.proj,norm2,mlp.fc1,mlp.fc2}`).
 
+use super::linear::Linear;
 use candle_core::{Module, Tensor};
-use candle_nn::Linear;
 
 use crate::model::ops::{self, LayerNorm};
 
@@ -71,7 +71,7 @@ impl Attention {
         let bias = Tensor::cat(&[&q_bias, &k_bias, &v_bias], 0)?;
         let head_dim = c / cfg.num_heads;
         Ok(Self {
-            qkv: Linear::new(w, Some(bias)),
+            qkv: vb.pp("qkv").make_linear(w, Some(bias))?,
             proj: vb.pp("proj").linear(c, c, true)?,
             num_heads: cfg.num_heads,
             scale: (head_dim as f64).powf(-0.5),

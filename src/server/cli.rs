@@ -29,7 +29,8 @@ pub struct ServeArgs {
     /// weights. Default: the tiny checkpoint of `weights/tiny` (embedded).
     #[arg(long)]
     pub model: Option<String>,
-    /// Compute dtype; auto: bf16 on CUDA, f32 on the CPU.
+    /// Compute dtype; auto: bf16 on CUDA and, for full-width models, on a CPU
+    /// with AVX-512 BF16 (packed kernel); else f32.
     #[arg(long, value_enum, default_value = "auto")]
     pub dtype: crate::device::DtypeArg,
     /// Quantize the LLM's linear layers at load.
@@ -337,7 +338,9 @@ fn load(args: &ServeArgs) -> anyhow::Result<(TrackVla, String)> {
     };
     let device = crate::device::parse_device(&args.device)?;
     let opts = LoadOptions {
-        dtype: args.dtype.resolve(&device),
+        dtype: args
+            .dtype
+            .resolve(&device, crate::model::loader::llm_width(&name)),
         quantize: args.quantize,
         device,
         ..Default::default()
