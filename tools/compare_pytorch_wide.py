@@ -15,7 +15,10 @@ them). trackvla runs `trackvla profile --model trackvla-7b` with 1 and with 2 vi
 layers per dtype; a piece's time is the difference (so the patch embedding, pooling,
 embedding lookup and final norm drop out). trackvla's bf16 on a CPU with the packed
 kernel is bf16 linear weights over f32 activations (docs/PERFORMANCE.md).
-The two sides alternate for `--rounds` rounds; each figure is the better of the rounds.
+The two sides alternate for `--rounds` rounds; each time is the best of the rounds, and the
+ratio column is the median over rounds of (trackvla's faster dtype / PyTorch's faster dtype)
+within a round, the two measured minutes apart (this machine's speed drifts by 30 % and more
+between minutes: a ratio within a round is the steadier figure).
 Random weights (std 0.02) on both sides: times do not depend on the values.
 """
 
@@ -167,8 +170,10 @@ def main():
     for piece in ("vision_block", "llm_layer", "vqa_layer_head"):
         p32, p16 = best(py, f"{piece}_f32"), best(py, f"{piece}_bf16")
         t32, t16 = best(tv, f"{piece}_f32"), best(tv, f"{piece}_bf16")
-        fastest_py = min(p32, p16)
-        fastest_tv = min(t32, t16)
+        per_round = sorted(
+            min(t[f"{piece}_f32"], t[f"{piece}_bf16"]) / min(p[f"{piece}_f32"], p[f"{piece}_bf16"])
+            for p, t in zip(py, tv)
+        )
         rows.append(
             {
                 "piece": piece,
@@ -176,7 +181,8 @@ def main():
                 "pytorch_bf16_ms": p16,
                 "trackvla_f32_ms": t32,
                 "trackvla_bf16_ms": t16,
-                "trackvla_over_fastest_pytorch": fastest_tv / fastest_py,
+                "trackvla_over_fastest_pytorch": statistics.median(per_round),
+                "per_round_ratios": per_round,
             }
         )
     report = {
@@ -194,11 +200,13 @@ def main():
         return
     print(f"torch {torch.__version__}, {args.threads} threads, median of {args.repeat}, "
           f"better of {args.rounds} alternating rounds; trackvla kernel: {report['cpu_kernel']}")
-    print(f"{'piece':16} {'torch f32':>10} {'torch bf16':>11} {'tv f32':>9} {'tv bf16':>9} {'tv/best torch':>14}")
+    print(f"{'piece':16} {'torch f32':>10} {'torch bf16':>11} {'tv f32':>9} {'tv bf16':>9} "
+          f"{'tv/best torch':>14}  per round")
     for r in rows:
+        rounds = " ".join(f"{x:.2f}" for x in r["per_round_ratios"])
         print(f"{r['piece']:16} {r['pytorch_f32_ms']:10.1f} {r['pytorch_bf16_ms']:11.1f} "
               f"{r['trackvla_f32_ms']:9.1f} {r['trackvla_bf16_ms']:9.1f} "
-              f"{r['trackvla_over_fastest_pytorch']:14.2f}")
+              f"{r['trackvla_over_fastest_pytorch']:14.2f}  {rounds}")
 
 
 if __name__ == "__main__":

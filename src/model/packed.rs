@@ -333,7 +333,11 @@ mod avx512 {
         c: &mut [f32],
     ) {
         let (n, k, kpairs) = (w.n, w.k, w.kpairs);
-        let lda = kpairs * 2;
+        // Rows of the rounded activations a whole number of cache lines
+        // apart, and an odd number of them: with a power-of-two stride
+        // (K = 4096: 8 KiB) the 12 rows of a tile would share one L1 set
+        // (measured: 13–15 % of a K = 4096 product).
+        let lda = 32 * ((kpairs * 2).div_ceil(32) | 1);
         let mut ab = vec![bf16::ZERO; m * lda];
         let rows_per_task = (1usize << 16).div_ceil(k.max(1)).max(1);
         ab.par_chunks_mut(lda * rows_per_task)
