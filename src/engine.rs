@@ -122,6 +122,8 @@ pub struct ModelInfo {
     pub device: String,
     /// The compute dtype (`f32`, `f16`, `bf16`).
     pub dtype: String,
+    /// The CPU kernel of packed bf16 linear layers (`avx512-bf16`), if any.
+    pub cpu_kernel: Option<String>,
 }
 
 /// `cpu`, `cuda:N` or `metal:N`: a device as flags and `/healthz` name it.
@@ -146,7 +148,8 @@ impl ModelInfo {
             context_tokens: model.config.llm.max_position_embeddings,
             max_new_tokens: model.config.max_new_tokens,
             device: device_name(model.device()),
-            dtype: model.dtype().as_str().to_string(),
+            dtype: model.dtype_name().to_string(),
+            cpu_kernel: model.cpu_kernel().map(|k| k.name().to_string()),
         }
     }
 }

@@ -163,7 +163,8 @@ fn load(args: &ModelArgs) -> anyhow::Result<TrackVla> {
         model = %args.model,
         secs = t.elapsed().as_secs_f64(),
         device = %trackvla::engine::device_name(m.device()),
-        dtype = m.dtype().as_str(),
+        dtype = m.dtype_name(),
+        cpu_kernel = m.cpu_kernel().map(|k| k.name()),
         "model loaded"
     );
     // The CLI prints stage times: make them device times.

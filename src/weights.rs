@@ -153,6 +153,11 @@ impl Weights {
         self
     }
 
+    /// The kernel linear layers are packed for ([`Weights::with_packing`]).
+    pub fn packing(&self) -> Option<Kernel> {
+        self.pack
+    }
+
     /// Weights that allocate nothing, for counting parameters of a config.
     pub fn meta() -> Self {
         Self {
@@ -563,5 +568,41 @@ impl Weights {
                 .get(inner)
                 .map(|i| i.layout.shape().dims().to_vec()),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn draw(threads: usize, seed: u64, name: &str, n: usize) -> Vec<f32> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
+        pool.install(|| seeded_normal(seed, name, n, 0.02).expect("draw"))
+    }
+
+    #[test]
+    fn seeded_weights_depend_on_seed_and_name_not_on_threads() {
+        // Past several 64 Ki chunks, and not a multiple of one.
+        let n = 5 * (1 << 16) + 123;
+        let one = draw(1, 7, "model.layers.0.mlp.up_proj.weight", n);
+        assert_eq!(one, draw(2, 7, "model.layers.0.mlp.up_proj.weight", n));
+        assert_eq!(one, draw(3, 7, "model.layers.0.mlp.up_proj.weight", n));
+        // A prefix of a longer draw: chunk i is the same stream whatever n.
+        assert_eq!(
+            one[..1000],
+            draw(2, 7, "model.layers.0.mlp.up_proj.weight", 1000)[..]
+        );
+        assert_ne!(one, draw(2, 8, "model.layers.0.mlp.up_proj.weight", n));
+        assert_ne!(one, draw(2, 7, "model.layers.1.mlp.up_proj.weight", n));
+        // Chunks are distinct streams, not copies of the first.
+        assert_ne!(one[..1000], one[1 << 16..(1 << 16) + 1000]);
+        let mean = one.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
+        let var = one.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+        assert!(mean.abs() < 1e-3, "mean {mean}");
+        assert!((var.sqrt() - 0.02).abs() < 1e-3, "std {}", var.sqrt());
+        assert!(seeded_normal(1, "x", 4, f32::NAN).is_err());
     }
 }

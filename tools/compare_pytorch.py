@@ -105,10 +105,10 @@ def pytorch_times(model_dir, frames, repeat, warmup):
     return {k: statistics.median(v) for k, v in times.items()}, best
 
 
-def trackvla_times(binary, model_dir, frames, repeat, threads):
+def trackvla_times(binary, model_dir, frames, repeat, threads, dtype):
     env = dict(os.environ, RAYON_NUM_THREADS=str(threads), RUST_LOG="warn")
     cmd = [str(binary), "track", "--model", str(model_dir), "--instruction", INSTRUCTION,
-           "--zero-noise", "--repeat", str(repeat)] + [str(f) for f in frames]
+           "--dtype", dtype, "--zero-noise", "--repeat", str(repeat)] + [str(f) for f in frames]
     out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
     lines = [json.loads(l) for l in out.splitlines() if l.strip()]
     return lines[1], lines[0]
@@ -121,6 +121,8 @@ def main():
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--model", default=str(ROOT / "weights" / "tiny"))
     ap.add_argument("--binary", default=str(ROOT / "target" / "release" / "trackvla"))
+    ap.add_argument("--dtype", default="f32",
+                    help="trackvla's --dtype (bf16: the packed kernel where the CPU has one)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -131,16 +133,16 @@ def main():
         sys.exit(f"{a.binary} not found: cargo build --release first")
     # Alternate the two, twice, and keep each one's better run, so that the load of a shared
     # machine affects both alike.
-    rs, reply = trackvla_times(a.binary, model_dir, frames, a.repeat, a.threads)
+    rs, reply = trackvla_times(a.binary, model_dir, frames, a.repeat, a.threads, a.dtype)
     py, (traj, idx) = pytorch_times(model_dir, frames, a.repeat, a.warmup)
-    rs2, _ = trackvla_times(a.binary, model_dir, frames, a.repeat, a.threads)
+    rs2, _ = trackvla_times(a.binary, model_dir, frames, a.repeat, a.threads, a.dtype)
     py2, _ = pytorch_times(model_dir, frames, a.repeat, a.warmup)
     stages = ["preprocess", "vision", "llm", "action", "total"]
     rs = {k: min(rs[k], rs2[k]) for k in stages}
     py = {k: min(py[k], py2[k]) for k in stages}
     diff = float((traj - torch.tensor(reply["waypoints"])).abs().max())
     res = {
-        "threads": a.threads, "repeat": a.repeat, "torch": torch.__version__,
+        "threads": a.threads, "repeat": a.repeat, "torch": torch.__version__, "dtype": a.dtype,
         "pytorch_ms": py, "trackvla_ms": rs,
         "ratio_pytorch_over_trackvla": {k: py[k] / rs[k] if rs[k] > 0 else None for k in stages},
         "same_anchor": idx == reply["anchor"], "max_abs_waypoint_diff": diff,
@@ -148,7 +150,8 @@ def main():
     if a.json:
         print(json.dumps(res, indent=2))
     else:
-        print(f"threads={a.threads} repeat={a.repeat} (medians, ms; better of 2 alternating runs each)")
+        print(f"torch {torch.__version__}, trackvla --dtype {a.dtype}, threads={a.threads} "
+              f"repeat={a.repeat} (medians, ms; better of 2 alternating runs each)")
         print(f"{'stage':12s} {'pytorch':>9s} {'trackvla':>9s} {'pt/tv':>7s}")
         for k in stages:
             r = res["ratio_pytorch_over_trackvla"][k]

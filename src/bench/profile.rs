@@ -205,7 +205,7 @@ pub fn profile(args: &ProfileArgs) -> Result<Vec<ProfileReport>> {
     m.set_synced_timing(true);
     args.batches
         .iter()
-        .map(|&batch| profile_batch(&m, args, &opts, batch, load_s))
+        .map(|&batch| profile_batch(&m, args, batch, load_s))
         .collect()
 }
 
@@ -213,7 +213,6 @@ pub fn profile(args: &ProfileArgs) -> Result<Vec<ProfileReport>> {
 fn profile_batch(
     m: &TrackVla,
     args: &ProfileArgs,
-    opts: &LoadOptions,
     batch: usize,
     load_s: f64,
 ) -> Result<ProfileReport> {
@@ -297,7 +296,7 @@ fn profile_batch(
     Ok(ProfileReport {
         model: args.model.clone(),
         device: crate::engine::device_name(m.device()),
-        dtype: opts.dtype.as_str().to_string(),
+        dtype: m.dtype_name().to_string(),
         quantize: args.quantize,
         vision_layers: m.config.vision.num_layers,
         llm_layers: m.config.llm.num_hidden_layers,
@@ -317,7 +316,7 @@ fn profile_batch(
         threads: std::env::var("RAYON_NUM_THREADS")
             .ok()
             .and_then(|v| v.parse().ok()),
-        cpu_kernel: opts.weights_dtype().1.map(|k| k.name().to_string()),
+        cpu_kernel: m.cpu_kernel().map(|k| k.name().to_string()),
     })
 }
 

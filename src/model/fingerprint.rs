@@ -68,7 +68,8 @@ fn is_model_file(p: &Path) -> bool {
 /// The fingerprint of `model` (a folder or a preset name, as `--model`
 /// takes it) loaded in `dtype`, with `quantize` (its flag value) and `seed`
 /// (used by presets only, whose random weights also depend on the kind of
-/// device that drew them: `cpu` or `cuda`): 16 hex digits.
+/// device that drew them: `cpu` or `cuda`; `cpu+KERNEL` for bf16 linear
+/// layers packed for that CPU kernel): 16 hex digits.
 pub fn fingerprint(
     model: &str,
     dtype: DType,

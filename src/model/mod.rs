@@ -214,6 +214,9 @@ pub struct TrackVla {
     prompts: PromptBuilder,
     device: Device,
     dtype: DType,
+    /// The CPU kernel the linear layers are packed for (bf16 weights over
+    /// `dtype` = f32 activations), if they are.
+    cpu_kernel: Option<packed::Kernel>,
     /// Synchronise the device at stage boundaries so that stage times are
     /// device times ([`TrackVla::set_synced_timing`]).
     synced_timing: bool,
@@ -286,6 +289,7 @@ impl TrackVla {
             prompts,
             device: weights.device().clone(),
             dtype: weights.dtype(),
+            cpu_kernel: weights.packing(),
             synced_timing: false,
             vars: weights.var_map().cloned(),
             config,
@@ -295,8 +299,22 @@ impl TrackVla {
     pub fn device(&self) -> &Device {
         &self.device
     }
+    /// The dtype of activations and of every tensor but packed weights.
     pub fn dtype(&self) -> DType {
         self.dtype
+    }
+    /// The CPU kernel the linear layers are packed for, if they are.
+    pub fn cpu_kernel(&self) -> Option<packed::Kernel> {
+        self.cpu_kernel
+    }
+    /// The dtype as `--dtype` names it: `bf16` for packed bf16 linear layers
+    /// (over f32 activations), else [`TrackVla::dtype`].
+    pub fn dtype_name(&self) -> &'static str {
+        if self.cpu_kernel.is_some() {
+            "bf16"
+        } else {
+            self.dtype.as_str()
+        }
     }
     /// Makes stage times true device times: with `on`, every stage boundary
     /// ([`TrackVla::stage_boundary`]) waits for the device's queued work. On a

@@ -362,7 +362,8 @@ fn load(args: &ServeArgs) -> anyhow::Result<(TrackVla, String)> {
         can_track = m.can_track(),
         history_frames = m.config.history_frames,
         device = %crate::engine::device_name(m.device()),
-        dtype = m.dtype().as_str(),
+        dtype = m.dtype_name(),
+        cpu_kernel = m.cpu_kernel().map(|k| k.name()),
         "model loaded"
     );
     Ok((m, name))
@@ -398,18 +399,16 @@ pub fn serve_main(args: ServeArgs) -> anyhow::Result<()> {
     let (model, name) = load(&args)?;
     if let Some(store) = &mut config.store {
         let quantize = args.quantize.map(|q| format!("{q:?}"));
-        store.namespace = crate::model::fingerprint(
-            &name,
-            model.dtype(),
-            quantize.as_deref(),
-            0,
-            if model.device().is_cpu() {
-                "cpu"
-            } else {
-                "cuda"
-            },
-        )
-        .context("fingerprinting the model for the session store")?;
+        // Packed bf16 and candle's bf16 differ in their numbers (and in the
+        // dtype of the history they store): their replicas must not share.
+        let kind = match (model.device().is_cpu(), model.cpu_kernel()) {
+            (true, Some(k)) => format!("cpu+{}", k.name()),
+            (true, None) => "cpu".to_string(),
+            (false, _) => "cuda".to_string(),
+        };
+        store.namespace =
+            crate::model::fingerprint(&name, model.dtype(), quantize.as_deref(), 0, &kind)
+                .context("fingerprinting the model for the session store")?;
         store.window = model.config.history_frames;
         tracing::info!(
             fingerprint = %store.namespace,

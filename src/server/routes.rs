@@ -53,6 +53,7 @@ pub async fn healthz(State(state): State<AppState>) -> (StatusCode, Json<serde_j
             "history_frames": m.history_frames,
             "device": m.device,
             "dtype": m.dtype,
+            "cpu_kernel": m.cpu_kernel,
             "sessions": state.sessions().len(),
             "queue_depth": state.engine().queue_depth(),
             "uptime_s": state.uptime().as_secs(),
