@@ -111,6 +111,10 @@ fn check_track(name: &str, cpu_kernel: Option<Kernel>, tol: f32) -> bool {
             ": within 2× the error, best anchor not asserted"
         }
     );
+    eprintln!(
+        "{name}: best anchor {} (fixture {want_best})",
+        out.best_index
+    );
     if safe {
         assert_eq!(out.best_index, want_best, "{name}: best anchor");
     }

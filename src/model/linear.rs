@@ -13,7 +13,8 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Module, Shape, Tensor};
 use half::bf16;
 
-use super::packed::{Kernel, PackedBf16};
+pub use super::packed::Activation;
+use super::packed::{apply_activation, Kernel, PackedBf16};
 use crate::error::{Error, Result};
 
 /// A linear layer, dense or packed.
@@ -133,20 +134,39 @@ impl Linear {
     }
 }
 
-impl Module for Linear {
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+impl Linear {
+    /// `act(x Wᵀ + b)`; a packed layer applies `act` in the same call (one
+    /// pass over its output, vectorized), a dense one with candle's op.
+    pub fn forward_act(&self, x: &Tensor, act: Activation) -> candle_core::Result<Tensor> {
         match self {
-            Linear::Dense(l) => l.forward(x),
-            Linear::Packed(p) => {
-                let dt = x.dtype();
-                let x = x.to_dtype(DType::F32)?.contiguous()?;
-                x.apply_op1_no_bwd(&PackedOp(p.clone()))?.to_dtype(dt)
-            }
+            Linear::Dense(l) => match act {
+                Activation::GeluErf => l.forward(x)?.gelu_erf(),
+            },
+            Linear::Packed(p) => packed_forward(p, x, Some(act)),
         }
     }
 }
 
-struct PackedOp(Arc<PackedLinear>);
+fn packed_forward(
+    p: &Arc<PackedLinear>,
+    x: &Tensor,
+    act: Option<Activation>,
+) -> candle_core::Result<Tensor> {
+    let dt = x.dtype();
+    let x = x.to_dtype(DType::F32)?.contiguous()?;
+    x.apply_op1_no_bwd(&PackedOp(p.clone(), act))?.to_dtype(dt)
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Linear::Dense(l) => l.forward(x),
+            Linear::Packed(p) => packed_forward(p, x, None),
+        }
+    }
+}
+
+struct PackedOp(Arc<PackedLinear>, Option<Activation>);
 
 impl CustomOp1 for PackedOp {
     fn name(&self) -> &'static str {
@@ -174,8 +194,11 @@ impl CustomOp1 for PackedOp {
             candle_core::bail!("packed linear: input width {k}, weight takes {}", p.w.k());
         }
         let m = (end - start).checked_div(k).unwrap_or(0);
-        let y =
+        let mut y =
             p.w.matmul(p.kernel, &data[start..end], m, p.bias.as_deref());
+        if let Some(act) = self.1 {
+            apply_activation(&mut y, act);
+        }
         if let Some(last) = dims.last_mut() {
             *last = p.w.n();
         }

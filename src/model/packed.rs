@@ -193,6 +193,67 @@ impl PackedBf16 {
     }
 }
 
+/// An elementwise function applied to a product's output in the same call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    /// Exact (erf) GELU, `x/2 · (1 + erf(x/√2))`: EVA's MLP and the projector.
+    GeluErf,
+}
+
+/// erf for f32 (a rational approximation, |error| < 5e-7 against f64's erf;
+/// exact ±1 past ±4): a form the compiler vectorizes, unlike a libm call.
+#[inline(always)]
+fn erf(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let p = -2.726_142e-10_f32;
+    let p = p * x2 + 2.770_681_4e-8;
+    let p = p * x2 - 2.101_024e-6;
+    let p = p * x2 - 5.692_506_4e-5;
+    let p = p * x2 - 7.349_906_3e-4;
+    let p = p * x2 - 2.954_600_1e-3;
+    let p = p * x2 - 1.609_603_3e-2;
+    let q = -1.456_607_2e-5f32;
+    let q = q * x2 - 2.133_740_6e-4;
+    let q = q * x2 - 1.682_827e-3;
+    let q = q * x2 - 7.373_329_2e-3;
+    let q = q * x2 - 1.426_474e-2;
+    x * p / q
+}
+
+#[inline(always)]
+fn gelu_erf_slice(c: &mut [f32]) {
+    for x in c.iter_mut() {
+        *x = 0.5 * *x * (1.0 + erf(*x * std::f32::consts::FRAC_1_SQRT_2));
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gelu_erf_slice_avx512(c: &mut [f32]) {
+    gelu_erf_slice(c)
+}
+
+/// Applies `act` to every element of `v`, in parallel chunks.
+pub fn apply_activation(v: &mut [f32], act: Activation) {
+    #[cfg(target_arch = "x86_64")]
+    let wide = std::arch::is_x86_feature_detected!("avx512f");
+    #[cfg(not(target_arch = "x86_64"))]
+    let wide = false;
+    match act {
+        Activation::GeluErf => v.par_chunks_mut(1 << 14).for_each(|c| {
+            #[cfg(target_arch = "x86_64")]
+            if wide {
+                // SAFETY: the CPU has avx512f (checked above).
+                unsafe { gelu_erf_slice_avx512(c) };
+                return;
+            }
+            let _ = wide;
+            gelu_erf_slice(c)
+        }),
+    }
+}
+
 /// A raw output pointer shared by the tasks that write disjoint column panels.
 #[derive(Clone, Copy)]
 struct OutPtr(*mut f32);
@@ -457,6 +518,29 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn gelu_erf_matches_candles_exact_gelu() {
+        // Every 1/1000 over [-10, 10], plus the extremes.
+        let mut x: Vec<f32> = (-10_000..=10_000).map(|i| i as f32 * 1e-3).collect();
+        x.extend([-1e4f32, 1e4, -40.0, 40.0, 1e-30, -1e-30]);
+        let want = candle_core::Tensor::new(x.as_slice(), &candle_core::Device::Cpu)
+            .and_then(|t| t.gelu_erf())
+            .and_then(|t| t.to_vec1::<f32>())
+            .expect("candle's gelu_erf");
+        let mut got = x.clone();
+        apply_activation(&mut got, Activation::GeluErf);
+        let worst = x
+            .iter()
+            .zip(got.iter().zip(&want))
+            .map(|(&x, (&g, &w))| (g - w).abs() / x.abs().max(1.0))
+            .fold(0f32, f32::max);
+        eprintln!("gelu: worst difference {worst:e} (relative to max(1, |x|))");
+        assert!(
+            worst <= 1e-6,
+            "gelu differs by {worst:e} (relative to max(1, |x|))"
+        );
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! Cross-modality projector (paper §3, LLaVA `mlp2x_gelu`): Linear(C→D) →
 //! GELU (erf) → Linear(D→D). Names `model.mm_projector.{0,2}`.
 
-use super::linear::Linear;
+use super::linear::{Activation, Linear};
 use candle_core::{Module, Tensor};
 
 use crate::error::Result;
@@ -23,6 +23,8 @@ impl Projector {
     /// `(…, C)` → `(…, D)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = x.to_dtype(self.fc0.dtype())?;
-        Ok(self.fc2.forward(&self.fc0.forward(&x)?.gelu_erf()?)?)
+        Ok(self
+            .fc2
+            .forward(&self.fc0.forward_act(&x, Activation::GeluErf)?)?)
     }
 }

@@ -4,7 +4,7 @@
 //! Tensor names are LAVIS' (`cls_token`, `pos_embed`, `patch_embed.proj`,
 //! `blocks.N.{norm1,attn.qkv,attn.q_bias,attn.v_bias,attn.proj,norm2,mlp.fc1,mlp.fc2}`).
 
-use super::linear::Linear;
+use super::linear::{Activation, Linear};
 use candle_core::{Module, Tensor};
 
 use crate::model::ops::{self, LayerNorm};
@@ -124,9 +124,11 @@ impl Block {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = (x + self.attn.forward(&self.norm1.forward(x)?)?)?;
-        let m = self
-            .fc2
-            .forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?)?;
+        let m = self.fc2.forward(
+            &self
+                .fc1
+                .forward_act(&self.norm2.forward(&x)?, Activation::GeluErf)?,
+        )?;
         Ok((x + m)?)
     }
 }
