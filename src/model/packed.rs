@@ -296,15 +296,9 @@ mod avx512 {
         }
     }
 
-    /// One tile: `R` rows × [`NR`] columns over `kpairs` K pairs. `a` points at
-    /// the tile's first row (stride `lda` bf16), `b` at the panel's block,
-    /// `c` at the output tile (stride `ldc`). Lanes outside `mask` are neither
-    /// read nor written. The first K block starts from the bias (or zero),
-    /// later ones from `c`.
-    #[allow(clippy::too_many_arguments)]
-    #[inline]
-    #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn tile<const R: usize>(
+    /// The operands of one tile (see [`tile`]).
+    #[derive(Clone, Copy)]
+    struct Tile {
         a: *const bf16,
         lda: usize,
         b: *const bf16,
@@ -314,7 +308,27 @@ mod avx512 {
         mask: u32,
         accumulate: bool,
         bias: *const f32,
-    ) {
+    }
+
+    /// One tile: `R` rows × [`NR`] columns over `kpairs` K pairs. `a` points at
+    /// the tile's first row (stride `lda` bf16), `b` at the panel's block,
+    /// `c` at the output tile (stride `ldc`). Lanes outside `mask` are neither
+    /// read nor written. The first K block starts from the bias (or zero),
+    /// later ones from `c`.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn tile<const R: usize>(t: Tile) {
+        let Tile {
+            a,
+            lda,
+            b,
+            kpairs,
+            c,
+            ldc,
+            mask,
+            accumulate,
+            bias,
+        } = t;
         let mut acc0 = [_mm512_setzero_ps(); R];
         let mut acc1 = [_mm512_setzero_ps(); R];
         for q in 0..kpairs {
@@ -345,23 +359,11 @@ mod avx512 {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn tile_dyn(
-        rows: usize,
-        a: *const bf16,
-        lda: usize,
-        b: *const bf16,
-        kpairs: usize,
-        c: *mut f32,
-        ldc: usize,
-        mask: u32,
-        accumulate: bool,
-        bias: *const f32,
-    ) {
+    unsafe fn tile_dyn(rows: usize, t: Tile) {
         macro_rules! go {
             ($r:literal) => {
-                tile::<$r>(a, lda, b, kpairs, c, ldc, mask, accumulate, bias)
+                tile::<$r>(t)
             };
         }
         match rows {
@@ -446,15 +448,17 @@ mod avx512 {
                             unsafe {
                                 tile_dyn(
                                     rows,
-                                    ab.as_ptr().add(r0 * lda + 2 * q0),
-                                    lda,
-                                    block,
-                                    qn,
-                                    out.at(r0 * n + col),
-                                    n,
-                                    mask,
-                                    q0 > 0,
-                                    bias,
+                                    Tile {
+                                        a: ab.as_ptr().add(r0 * lda + 2 * q0),
+                                        lda,
+                                        b: block,
+                                        kpairs: qn,
+                                        c: out.at(r0 * n + col),
+                                        ldc: n,
+                                        mask,
+                                        accumulate: q0 > 0,
+                                        bias,
+                                    },
                                 )
                             };
                             r0 += rows;
