@@ -899,3 +899,23 @@ async fn batched_replies_equal_unbatched() {
     }
     assert_eq!(alone.iter().flatten().count(), 24);
 }
+
+/// `--dtype bf16` on the CPU: `/healthz` names the packed kernel where this
+/// CPU has one, and none when `TRACKVLA_CPU_KERNELS=candle` turns it off.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_names_the_packed_bf16_kernel_or_none() {
+    use trackvla::model::packed;
+    let detected = packed::detect().map(|k| k.name());
+    for (env, want) in [(None, detected), (Some("candle"), None)] {
+        let envs: Vec<(&str, &str)> = env.map(|v| (packed::KERNELS_ENV, v)).into_iter().collect();
+        let child = spawn_serve(&["--dtype", "bf16"], &envs).await;
+        let v: Value = reqwest::get(format!("http://{}/healthz", child.addr))
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        assert_eq!(v["dtype"], "bf16", "{v}");
+        assert_eq!(v["cpu_kernel"], json!(want), "{v}");
+    }
+}
