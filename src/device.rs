@@ -45,7 +45,7 @@ impl DtypeArg {
 ///   reach past f16's 65 504 in some layers of some checkpoints).
 /// - **CPU with a packed bf16 kernel** ([`crate::model::packed::kernel`]:
 ///   AVX-512 BF16), **LLM width ≥ [`PACKED_AUTO_MIN_WIDTH`]: bf16** — bf16
-///   linear weights over f32 activations, 2–4× faster per layer than f32
+///   linear weights over f32 activations, 1.7–6× faster per layer than f32
 ///   and half the memory (docs/PERFORMANCE.md "CPU").
 /// - **Otherwise on the CPU: f32.** candle's CPU matmul has no bf16 kernel
 ///   (it widens), so candle's bf16 saves memory but no time; and the small

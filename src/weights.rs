@@ -109,7 +109,8 @@ impl Weights {
     /// profiled model never needs. On the CPU each tensor is drawn from its
     /// own generators (the seed and its name, [`seeded_normal`]) in parallel,
     /// the same values whatever the thread count and load order, and only
-    /// the model holds it: the 7B preset is made in its own size, in seconds.
+    /// the model holds it: the 7B preset is made in its own size (≈ 1 min on
+    /// 2 cores).
     pub fn random_frozen(seed: u64, dtype: DType, device: &Device) -> Self {
         let mut w = Self::random_init(seed, dtype, device, false);
         if let Backend::Vars { frozen, .. } = &mut w.backend {
