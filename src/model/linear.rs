@@ -78,14 +78,6 @@ impl Linear {
         })))
     }
 
-    /// Output width.
-    pub fn out_dim(&self) -> usize {
-        match self {
-            Linear::Dense(l) => l.weight().dims().first().copied().unwrap_or(0),
-            Linear::Packed(p) => p.w.n(),
-        }
-    }
-
     /// The dtype the layer takes and returns.
     pub fn dtype(&self) -> DType {
         match self {
@@ -122,19 +114,6 @@ impl Linear {
         }
     }
 
-    /// Bytes of weight and bias held.
-    pub fn bytes(&self) -> usize {
-        match self {
-            Linear::Dense(l) => {
-                let size = |t: &Tensor| t.elem_count() * t.dtype().size_in_bytes();
-                size(l.weight()) + l.bias().map_or(0, size)
-            }
-            Linear::Packed(p) => p.w.bytes() + p.bias.as_ref().map_or(0, |b| b.len() * 4),
-        }
-    }
-}
-
-impl Linear {
     /// `act(x Wᵀ + b)`; a packed layer applies `act` in the same call (one
     /// pass over its output, vectorized), a dense one with candle's op.
     pub fn forward_act(&self, x: &Tensor, act: Activation) -> candle_core::Result<Tensor> {

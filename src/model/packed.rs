@@ -133,10 +133,6 @@ impl PackedBf16 {
     pub fn k(&self) -> usize {
         self.k
     }
-    /// Bytes held.
-    pub fn bytes(&self) -> usize {
-        self.data.len() * 2
-    }
 
     /// The weight `(n, k)` row-major as f32 (exact: every bf16 is an f32).
     pub fn unpack(&self) -> Vec<f32> {
@@ -234,23 +230,20 @@ unsafe fn gelu_erf_slice_avx512(c: &mut [f32]) {
     gelu_erf_slice(c)
 }
 
+/// GELU over a chunk, 16 lanes wide where the CPU has AVX-512.
+fn gelu_erf_chunk(c: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has avx512f (checked just above).
+        return unsafe { gelu_erf_slice_avx512(c) };
+    }
+    gelu_erf_slice(c)
+}
+
 /// Applies `act` to every element of `v`, in parallel chunks.
 pub fn apply_activation(v: &mut [f32], act: Activation) {
-    #[cfg(target_arch = "x86_64")]
-    let wide = std::arch::is_x86_feature_detected!("avx512f");
-    #[cfg(not(target_arch = "x86_64"))]
-    let wide = false;
     match act {
-        Activation::GeluErf => v.par_chunks_mut(1 << 14).for_each(|c| {
-            #[cfg(target_arch = "x86_64")]
-            if wide {
-                // SAFETY: the CPU has avx512f (checked above).
-                unsafe { gelu_erf_slice_avx512(c) };
-                return;
-            }
-            let _ = wide;
-            gelu_erf_slice(c)
-        }),
+        Activation::GeluErf => v.par_chunks_mut(1 << 14).for_each(gelu_erf_chunk),
     }
 }
 
